@@ -1,0 +1,466 @@
+"""The async Bus: typed publish, `latest` / `reliable` subscriptions, queries, queryables and
+liveliness over one zenoh session.
+
+Zenoh calls its callbacks on its own threads; every callback here only copies the key and the
+payload bytes and hands them to the event loop with `call_soon_threadsafe`. Decoding,
+validation and user code run on the loop. A payload that fails validation is logged (rate
+limited) with its key and error and dropped; the subscription keeps working.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import inspect
+import itertools
+import logging
+import time
+from collections import deque
+from collections.abc import AsyncIterator, Awaitable, Callable
+from dataclasses import dataclass
+from typing import Any, Generic, TypeVar
+
+import zenoh
+from pydantic import BaseModel
+
+from bus_schema import keys
+from bus_schema.codec import ENCODING, DecodeError, decode, encode
+from bus_schema.messages import ServiceError
+from bus_schema.zconfig import ZenohSettings, build_config
+
+M = TypeVar("M", bound=BaseModel)
+R = TypeVar("R", bound=BaseModel)
+
+log = logging.getLogger("auro.bus")
+
+
+class BusError(Exception):
+    """Base of the bus's own errors."""
+
+
+class QueryError(BusError):
+    """A query got an error reply, no reply, or an undecodable reply."""
+
+    def __init__(self, key: str, code: str, detail: str) -> None:
+        super().__init__(f"query {key}: {code}: {detail}")
+        self.key = key
+        self.code = code
+        self.detail = detail
+
+
+class QueryTimeout(QueryError):
+    """No queryable answered within the timeout."""
+
+
+class RateLimitedLog:
+    """Logs at most one line per `period` [s] wall time per key, counting what it suppressed."""
+
+    def __init__(self, logger: logging.Logger, period: float = 5.0) -> None:
+        self._logger = logger
+        self._period = period
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+
+    def warning(self, key: str, message: str, *args: object) -> None:
+        now = time.monotonic()
+        if now - self._last.get(key, -1e9) < self._period:
+            self._suppressed[key] = self._suppressed.get(key, 0) + 1
+            return
+        suppressed = self._suppressed.pop(key, 0)
+        self._last[key] = now
+        suffix = f" ({suppressed} similar suppressed)" if suppressed else ""
+        self._logger.warning(message + suffix, *args)
+
+
+@dataclass(frozen=True)
+class Envelope(Generic[M]):
+    key: str  # relative to the namespace
+    msg: M
+    received: float  # wall clock, time.monotonic() [s]
+
+
+class _Subscription(Generic[M]):
+    def __init__(self, bus: Bus, rel: str, message_type: type[M]) -> None:
+        self._bus = bus
+        self.rel = rel
+        self.message_type = message_type
+        self.received = 0
+        self.rejected = 0
+        self._zsub: Any = None
+
+    def _accept(self, key: str, payload: bytes) -> Envelope[M] | None:
+        try:
+            msg = decode(self.message_type, payload)
+        except DecodeError as exc:
+            self.rejected += 1
+            self._bus.rejections.warning(f"sub:{self.rel}", "dropped message on %s: %s", key, exc)
+            return None
+        self.received += 1
+        return Envelope(keys.relative(key, self._bus.namespace), msg, time.monotonic())
+
+    def close(self) -> None:
+        if self._zsub is not None:
+            with contextlib.suppress(Exception):
+                self._zsub.undeclare()
+            self._zsub = None
+
+
+class Latest(_Subscription[M]):
+    """Keeps the newest message per key; readers may skip messages (odometry, pose, detections)."""
+
+    def __init__(self, bus: Bus, rel: str, message_type: type[M]) -> None:
+        super().__init__(bus, rel, message_type)
+        self._by_key: dict[str, Envelope[M]] = {}
+        self._newest: Envelope[M] | None = None
+        self._changed = asyncio.Event()
+        self.on_update: list[Callable[[Envelope[M]], None]] = []
+
+    def _on_payload(self, key: str, payload: bytes) -> None:
+        env = self._accept(key, payload)
+        if env is None:
+            return
+        self._by_key[env.key] = env
+        self._newest = env
+        self._changed.set()
+        for callback in self.on_update:
+            callback(env)
+
+    @property
+    def value(self) -> M | None:
+        """The newest message on any matching key, or None before the first."""
+        return self._newest.msg if self._newest else None
+
+    @property
+    def envelope(self) -> Envelope[M] | None:
+        return self._newest
+
+    def by_key(self) -> dict[str, Envelope[M]]:
+        """The newest message of each matching key (for wildcard subscriptions)."""
+        return dict(self._by_key)
+
+    async def next(self, timeout: float | None = None) -> M:
+        """Wait for a message newer than the last call's; raises TimeoutError."""
+        self._changed.clear()
+        await asyncio.wait_for(self._changed.wait(), timeout)
+        assert self._newest is not None
+        return self._newest.msg
+
+    async def first(self, timeout: float | None = None) -> M:
+        """The current value, waiting for one if none has arrived yet."""
+        if self._newest is not None:
+            return self._newest.msg
+        return await self.next(timeout)
+
+
+class Reliable(_Subscription[M]):
+    """A bounded queue of every message (goals, commands, item events); drops the oldest when full."""
+
+    def __init__(self, bus: Bus, rel: str, message_type: type[M], maxsize: int) -> None:
+        super().__init__(bus, rel, message_type)
+        self._queue: deque[Envelope[M]] = deque()
+        self._maxsize = maxsize
+        self._ready = asyncio.Event()
+        self.overflowed = 0
+
+    def _on_payload(self, key: str, payload: bytes) -> None:
+        env = self._accept(key, payload)
+        if env is None:
+            return
+        if len(self._queue) >= self._maxsize:
+            self._queue.popleft()
+            self.overflowed += 1
+            self._bus.rejections.warning(f"overflow:{self.rel}", "queue for %s full, dropped the oldest message", self.rel)
+        self._queue.append(env)
+        self._ready.set()
+
+    def __len__(self) -> int:
+        return len(self._queue)
+
+    def get_nowait(self) -> Envelope[M] | None:
+        if not self._queue:
+            return None
+        env = self._queue.popleft()
+        if not self._queue:
+            self._ready.clear()
+        return env
+
+    async def recv(self, timeout: float | None = None) -> Envelope[M]:
+        """The next queued message; raises TimeoutError."""
+        while not self._queue:
+            self._ready.clear()
+            await asyncio.wait_for(self._ready.wait(), timeout)
+        env = self._queue.popleft()
+        if not self._queue:
+            self._ready.clear()
+        return env
+
+    def __aiter__(self) -> AsyncIterator[Envelope[M]]:
+        return self._iterate()
+
+    async def _iterate(self) -> AsyncIterator[Envelope[M]]:
+        while True:
+            yield await self.recv()
+
+
+class Alive:
+    """The set of live liveliness tokens matching a pattern, kept current."""
+
+    def __init__(self, bus: Bus, rel: str) -> None:
+        self._bus = bus
+        self.rel = rel
+        self.tokens: set[str] = set()
+        self._changed = asyncio.Event()
+        self._zsub: Any = None
+        self.listeners: list[Callable[[str, bool], None]] = []
+
+    def _on_token(self, key: str, alive: bool) -> None:
+        rel = keys.relative(key, self._bus.namespace)
+        if alive:
+            self.tokens.add(rel)
+        else:
+            self.tokens.discard(rel)
+        for listener in self.listeners:
+            listener(rel, alive)
+        self._changed.set()
+
+    async def wait_for(self, predicate: Callable[[set[str]], bool], timeout: float | None = None) -> None:
+        """Wait until `predicate(tokens)` holds; raises TimeoutError."""
+
+        async def _wait() -> None:
+            while not predicate(self.tokens):
+                self._changed.clear()
+                await self._changed.wait()
+
+        await asyncio.wait_for(_wait(), timeout)
+
+    def close(self) -> None:
+        if self._zsub is not None:
+            with contextlib.suppress(Exception):
+                self._zsub.undeclare()
+            self._zsub = None
+
+
+Handler = Callable[[M], "Awaitable[BaseModel] | BaseModel"]
+
+
+class Bus:
+    """One zenoh session with typed helpers. Create it inside a running event loop."""
+
+    def __init__(self, session: zenoh.Session, namespace: str = keys.DEFAULT_NAMESPACE) -> None:
+        self.session = session
+        self.namespace = namespace
+        self.loop = asyncio.get_running_loop()
+        self.rejections = RateLimitedLog(logging.getLogger("auro.bus.rejected"))
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._declared: list[Any] = []
+        self._tasks: set[asyncio.Task[None]] = set()
+        self._closed = False
+        self._ids = itertools.count()
+
+    @classmethod
+    @contextlib.asynccontextmanager
+    async def open(cls, settings: ZenohSettings) -> AsyncIterator[Bus]:
+        """Open a session for `settings` and close everything declared on it at exit."""
+        config = build_config(settings)
+        session = await asyncio.to_thread(zenoh.open, config)
+        bus = cls(session, settings.namespace)
+        try:
+            yield bus
+        finally:
+            await bus.close()
+
+    def key(self, rel: str) -> str:
+        return keys.absolute(rel, self.namespace)
+
+    # --- publish ----------------------------------------------------------------------------
+
+    def publish(self, rel: str, message: BaseModel) -> None:
+        """Publish `message` on `rel` (non-blocking; zenoh drops under congestion)."""
+        if self._closed:
+            return
+        publisher = self._publishers.get(rel)
+        if publisher is None:
+            publisher = self.session.declare_publisher(self.key(rel), encoding=ENCODING)
+            self._publishers[rel] = publisher
+        publisher.put(encode(message))
+
+    def put_raw(self, rel: str, payload: bytes, encoding: zenoh.Encoding = ENCODING) -> None:
+        """Publish bytes as they are: for tools and fault tests, not for services."""
+        self.session.put(self.key(rel), payload, encoding=encoding)
+
+    # --- subscribe --------------------------------------------------------------------------
+
+    def _hand_over(self, on_payload: Callable[[str, bytes], None]) -> Callable[[zenoh.Sample], None]:
+        loop = self.loop
+
+        def callback(sample: zenoh.Sample) -> None:
+            # zenoh thread: copy out and hand over, nothing more.
+            try:
+                loop.call_soon_threadsafe(on_payload, str(sample.key_expr), sample.payload.to_bytes())
+            except RuntimeError:  # loop closed during shutdown
+                pass
+
+        return callback
+
+    def latest(self, rel: str, message_type: type[M]) -> Latest[M]:
+        sub = Latest(self, rel, message_type)
+        sub._zsub = self.session.declare_subscriber(self.key(rel), self._hand_over(sub._on_payload))
+        self._declared.append(sub)
+        return sub
+
+    def reliable(self, rel: str, message_type: type[M], maxsize: int = 1000) -> Reliable[M]:
+        sub = Reliable(self, rel, message_type, maxsize)
+        sub._zsub = self.session.declare_subscriber(self.key(rel), self._hand_over(sub._on_payload))
+        self._declared.append(sub)
+        return sub
+
+    # --- liveliness -------------------------------------------------------------------------
+
+    def declare_token(self, rel: str) -> zenoh.LivelinessToken:
+        token = self.session.liveliness().declare_token(self.key(rel))
+        self._declared.append(token)
+        return token
+
+    def alive(self, rel: str) -> Alive:
+        watch = Alive(self, rel)
+        loop = self.loop
+
+        def callback(sample: zenoh.Sample) -> None:
+            try:
+                loop.call_soon_threadsafe(watch._on_token, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+            except RuntimeError:
+                pass
+
+        watch._zsub = self.session.liveliness().declare_subscriber(self.key(rel), callback, history=True)
+        self._declared.append(watch)
+        return watch
+
+    # --- query / serve ----------------------------------------------------------------------
+
+    async def query(self, rel: str, request: BaseModel, reply_type: type[R], timeout: float = 2.0) -> R:
+        """Ask the queryable on `rel`; the first reply wins.
+
+        Raises QueryTimeout when nothing answers in `timeout` [s] wall time (or no queryable
+        exists), QueryError for an error reply or an undecodable reply.
+        """
+        loop = self.loop
+        done: asyncio.Future[tuple[str, bytes, bool]] = loop.create_future()
+
+        def settle(result: tuple[str, bytes, bool] | None) -> None:
+            if done.done():
+                return
+            if result is None:
+                done.set_exception(QueryTimeout(rel, "NO_REPLY", f"no queryable answered within {timeout:g} s"))
+            else:
+                done.set_result(result)
+
+        def on_reply(reply: zenoh.Reply) -> None:
+            try:
+                if reply.ok is not None:
+                    item = (str(reply.ok.key_expr), reply.ok.payload.to_bytes(), True)
+                else:
+                    item = (rel, reply.err.payload.to_bytes() if reply.err is not None else b"", False)
+                loop.call_soon_threadsafe(settle, item)
+            except RuntimeError:
+                pass
+
+        def on_drop() -> None:
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(settle, None)
+
+        self.session.get(
+            self.key(rel),
+            zenoh.handlers.Callback(on_reply, on_drop),
+            payload=encode(request),
+            encoding=ENCODING,
+            timeout=timeout,
+            target=zenoh.QueryTarget.BEST_MATCHING,
+        )
+        try:
+            _, payload, ok = await asyncio.wait_for(done, timeout + 0.5)
+        except TimeoutError:
+            raise QueryTimeout(rel, "NO_REPLY", f"no queryable answered within {timeout:g} s") from None
+        if not ok:
+            try:
+                err = decode(ServiceError, payload)
+            except DecodeError:
+                raise QueryError(rel, "ERROR_REPLY", payload[:200].decode("utf-8", "replace")) from None
+            raise QueryError(rel, err.error, err.detail)
+        try:
+            return decode(reply_type, payload)
+        except DecodeError as exc:
+            raise QueryError(rel, "BAD_REPLY", str(exc)) from None
+
+    def serve(self, rel: str, request_type: type[M], handler: Callable[[M], Awaitable[BaseModel] | BaseModel]) -> zenoh.Queryable[None]:
+        """Answer queries on `rel` with `handler`; a bad request or a failing handler gets a
+        ServiceError reply (BAD_REQUEST / HANDLER_FAILED) instead of silence."""
+        loop = self.loop
+
+        def on_query_loop(query: zenoh.Query, payload: bytes) -> None:
+            task = loop.create_task(self._answer(rel, query, payload, request_type, handler))
+            self._tasks.add(task)
+            task.add_done_callback(self._tasks.discard)
+
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                payload = query.payload.to_bytes() if query.payload is not None else b""
+                loop.call_soon_threadsafe(on_query_loop, query, payload)
+            except RuntimeError:
+                pass
+
+        queryable = self.session.declare_queryable(self.key(rel), on_query)
+        self._declared.append(queryable)
+        return queryable
+
+    async def _answer(
+        self,
+        rel: str,
+        query: zenoh.Query,
+        payload: bytes,
+        request_type: type[M],
+        handler: Callable[[M], Awaitable[BaseModel] | BaseModel],
+    ) -> None:
+        try:
+            try:
+                request = decode(request_type, payload)
+            except DecodeError as exc:
+                self.rejections.warning(f"query:{rel}", "refused query on %s: %s", rel, exc)
+                query.reply_err(encode(ServiceError(error="BAD_REQUEST", detail=str(exc)[:2000])), encoding=ENCODING)
+                return
+            try:
+                result = handler(request)
+                if inspect.isawaitable(result):
+                    result = await result
+                assert isinstance(result, BaseModel), f"handler returned {type(result).__name__}"
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:
+                log.exception("handler for %s failed", rel)
+                detail = f"{type(exc).__name__}: {exc}"[:2000]
+                query.reply_err(encode(ServiceError(error="HANDLER_FAILED", detail=detail)), encoding=ENCODING)
+                return
+            query.reply(query.key_expr, encode(result), encoding=ENCODING)
+        except zenoh.ZError as exc:
+            log.warning("could not reply on %s: %s", rel, exc)
+        finally:
+            with contextlib.suppress(Exception):
+                query.drop()
+
+    # --- lifecycle --------------------------------------------------------------------------
+
+    async def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for task in list(self._tasks):
+            task.cancel()
+        for item in reversed(self._declared):
+            with contextlib.suppress(Exception):
+                if hasattr(item, "close"):
+                    item.close()
+                else:
+                    item.undeclare()
+        for publisher in self._publishers.values():
+            with contextlib.suppress(Exception):
+                publisher.undeclare()
+        await asyncio.to_thread(self.session.close)

@@ -1,0 +1,88 @@
+"""Sim time from `auro/clock`, like ROS `use_sim_time`, with optional pacing.
+
+A paced participant (a loop that drives robots: controller, nav planner) holds a liveliness
+token `alive/pace/{name}` and publishes `pace/{name}` with the sim time it waits for each time
+it sleeps. The simulator never publishes a time more than its lag bound past the slowest live
+participant's `awaiting`, so the world cannot outrun the services at `--speed max`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import heapq
+import itertools
+from collections.abc import AsyncIterator
+
+from bus_schema import keys
+from bus_schema.bus import Bus, Envelope
+from bus_schema.messages import Clock as ClockMsg
+from bus_schema.messages import PaceAck
+
+
+class Clock:
+    """Sim time as the simulator publishes it. `now` is 0.0 before the first tick."""
+
+    def __init__(self, bus: Bus, participant: str | None = None) -> None:
+        self._bus = bus
+        self.participant = participant
+        self.now = 0.0
+        self.started = asyncio.Event()
+        self._waiters: list[tuple[float, int, asyncio.Future[None]]] = []
+        self._seq = itertools.count()
+        self._sub = bus.latest(keys.CLOCK, ClockMsg)
+        self._sub.on_update.append(self._on_clock)
+        self._pace_key = keys.pace(participant) if participant else None
+        if participant:
+            bus.declare_token(keys.alive_pace(participant))
+        self._last_ack = -1.0
+
+    def _on_clock(self, env: Envelope[ClockMsg]) -> None:
+        if env.msg.stamp > self.now or not self.started.is_set():
+            self._advance(env.msg.stamp)
+
+    def _advance(self, stamp: float) -> None:
+        self.now = stamp
+        self.started.set()
+        while self._waiters and self._waiters[0][0] <= stamp + 1e-9:
+            _, _, fut = heapq.heappop(self._waiters)
+            if not fut.done():
+                fut.set_result(None)
+
+    def _ack(self, awaiting: float) -> None:
+        if self._pace_key is not None and awaiting != self._last_ack:
+            self._last_ack = awaiting
+            self._bus.publish(self._pace_key, PaceAck(participant=self.participant or "", awaiting=awaiting))
+
+    async def wait_started(self, timeout: float | None = None) -> float:
+        """Wait for the first clock tick; returns the sim time."""
+        await asyncio.wait_for(self.started.wait(), timeout)
+        return self.now
+
+    async def sleep_until(self, stamp: float) -> None:
+        """Return once sim time reaches `stamp` [s]."""
+        if not self.started.is_set():
+            await self.started.wait()
+        if self.now + 1e-9 >= stamp:
+            return
+        fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        heapq.heappush(self._waiters, (stamp, next(self._seq), fut))
+        self._ack(stamp)
+        await fut
+
+    async def sleep(self, dt: float) -> None:
+        """Sleep `dt` [s] of sim time."""
+        if not self.started.is_set():
+            await self.started.wait()
+        await self.sleep_until(self.now + dt)
+
+    async def every(self, period: float) -> AsyncIterator[float]:
+        """Yield the sim time at a fixed rate without drift; skips ticks that are already past."""
+        if not self.started.is_set():
+            await self.started.wait()
+        tick = self.now
+        while True:
+            yield self.now
+            tick += period
+            if tick < self.now - period:  # fell behind by more than a period: re-anchor
+                tick = self.now + period
+            await self.sleep_until(tick)

@@ -1,0 +1,147 @@
+"""Every key expression of the auro bus, built by small functions and validated at import.
+
+Builders return keys relative to the bus namespace (default `auro`); `Bus` prefixes them, so
+`keys.odom("robot1")` travels as `auro/robot1/odom`. Wildcards appear only in the `ALL_*`
+subscription patterns.
+"""
+
+from __future__ import annotations
+
+import re
+
+import zenoh
+
+DEFAULT_NAMESPACE = "auro"
+
+_CHUNK = re.compile(r"^[A-Za-z0-9_.\-]+$")
+
+
+def _chunk(value: str, what: str) -> str:
+    if not _CHUNK.match(value):
+        raise ValueError(f"{what} {value!r} is not a plain key chunk (letters, digits, _ . -)")
+    return value
+
+
+# --- world and sim -------------------------------------------------------------------------
+
+CLOCK = "clock"
+ITEM_HOLDERS = "item_holders"
+ITEM_LOG = "item_log"
+ESTOP = "estop"
+SIM_TRUTH = "sim/truth"
+SIM_MISSION = "sim/mission"
+SVC_ITEM_ASSESSMENT = "svc/item_assessment"
+SVC_RANDOM_GOAL = "svc/random_goal"
+
+
+def pace(participant: str) -> str:
+    """Where a paced participant reports the sim time it is waiting for."""
+    return f"pace/{_chunk(participant, 'participant')}"
+
+
+# --- per robot -----------------------------------------------------------------------------
+
+
+def cmd_vel(robot: str) -> str:
+    return f"{_chunk(robot, 'robot')}/cmd_vel"
+
+
+def odom(robot: str) -> str:
+    return f"{_chunk(robot, 'robot')}/odom"
+
+
+def scan(robot: str) -> str:
+    return f"{_chunk(robot, 'robot')}/scan"
+
+
+def items(robot: str) -> str:
+    return f"{_chunk(robot, 'robot')}/items"
+
+
+def camera(robot: str) -> str:
+    return f"{_chunk(robot, 'robot')}/camera"
+
+
+def pose(robot: str) -> str:
+    return f"{_chunk(robot, 'robot')}/pose"
+
+
+def state(robot: str) -> str:
+    return f"{_chunk(robot, 'robot')}/state"
+
+
+def nav_goal(robot: str) -> str:
+    """Queryable: NavGoal -> NavGoalResponse."""
+    return f"{_chunk(robot, 'robot')}/nav/goal"
+
+
+def nav_cancel(robot: str) -> str:
+    """Queryable: NavCancel -> NavCancelResponse."""
+    return f"{_chunk(robot, 'robot')}/nav/cancel"
+
+
+def nav_feedback(robot: str) -> str:
+    return f"{_chunk(robot, 'robot')}/nav/feedback"
+
+
+def nav_status(robot: str) -> str:
+    return f"{_chunk(robot, 'robot')}/nav/status"
+
+
+def nav_plan(robot: str) -> str:
+    return f"{_chunk(robot, 'robot')}/nav/plan"
+
+
+# --- presence ------------------------------------------------------------------------------
+
+
+def alive(process: str) -> str:
+    """Liveliness token of one process, e.g. `alive/controller-robot1`."""
+    return f"alive/{_chunk(process, 'process')}"
+
+
+def alive_pace(participant: str) -> str:
+    """Liveliness token held by a paced participant while it drives sim time."""
+    return f"alive/pace/{_chunk(participant, 'participant')}"
+
+
+# --- subscription patterns -------------------------------------------------------------------
+
+ALL = "**"
+ALL_ALIVE = "alive/*"
+ALL_PACE = "pace/*"
+ALL_PACE_ALIVE = "alive/pace/*"
+ALL_POSES = "*/pose"
+ALL_STATES = "*/state"
+ALL_SCANS = "*/scan"
+ALL_ITEMS = "*/items"
+ALL_CAMERAS = "*/camera"
+ALL_PLANS = "*/nav/plan"
+ALL_NAV_STATUS = "*/nav/status"
+
+
+def absolute(relative: str, namespace: str = DEFAULT_NAMESPACE) -> str:
+    """The full key expression of a relative key under `namespace`."""
+    return f"{namespace}/{relative}"
+
+
+def relative(absolute_key: str, namespace: str = DEFAULT_NAMESPACE) -> str:
+    """Strip `namespace/` from a received key."""
+    prefix = f"{namespace}/"
+    return absolute_key[len(prefix) :] if absolute_key.startswith(prefix) else absolute_key
+
+
+def _validate() -> None:
+    examples = [
+        CLOCK, ITEM_HOLDERS, ITEM_LOG, ESTOP, SIM_TRUTH, SIM_MISSION, SVC_ITEM_ASSESSMENT,
+        SVC_RANDOM_GOAL, pace("controller-robot1"), alive("nav_planner-robot1"),
+        alive_pace("nav_planner-robot1"), ALL, ALL_ALIVE, ALL_PACE, ALL_PACE_ALIVE, ALL_POSES,
+        ALL_STATES, ALL_SCANS, ALL_ITEMS, ALL_CAMERAS, ALL_PLANS, ALL_NAV_STATUS,
+    ]  # fmt: skip
+    for fn in (cmd_vel, odom, scan, items, camera, pose, state, nav_goal, nav_cancel, nav_feedback, nav_status, nav_plan):
+        examples.append(fn("robot1"))
+    for key in examples:
+        zenoh.KeyExpr(absolute(key))
+
+
+_validate()

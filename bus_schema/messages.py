@@ -1,0 +1,317 @@
+"""Every payload on the auro bus: frozen, strict pydantic models with units in descriptions.
+
+Floats are finite (NaN and inf are refused at validation), unknown fields are refused, and
+every message that describes the world carries `stamp`, the sim time [s] it refers to.
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+from typing import Annotated
+
+from pydantic import BaseModel, ConfigDict, Field
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Stamp = Annotated[float, Field(ge=0.0, allow_inf_nan=False, description="sim time [s]")]
+RobotId = Annotated[str, Field(pattern=r"^robot[1-9][0-9]?$", description="robot id, e.g. robot1")]
+Yaw = Annotated[float, Field(ge=-10.0, le=10.0, allow_inf_nan=False, description="heading [rad]")]
+# Arena coordinates stay well inside +/-10 m; anything outside is a broken sender.
+Coord = Annotated[float, Field(ge=-10.0, le=10.0, allow_inf_nan=False)]
+
+
+class Message(BaseModel):
+    """Base of every bus payload."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", strict=True)
+
+
+class Colour(StrEnum):
+    RED = "RED"
+    GREEN = "GREEN"
+    BLUE = "BLUE"
+
+
+ITEM_VALUES: dict[Colour, int] = {Colour.RED: 5, Colour.GREEN: 10, Colour.BLUE: 15}
+
+
+# --- time ------------------------------------------------------------------------------
+
+
+class Clock(Message):
+    stamp: Stamp
+    speed: Finite = Field(0.0, ge=0.0, description="target real-time factor; 0 means as fast as possible")
+
+
+class PaceAck(Message):
+    """A paced participant tells the simulator it has finished all work before `awaiting` [s]."""
+
+    participant: str = Field(min_length=1, max_length=128)
+    awaiting: Stamp
+
+
+# --- motion and sensors ------------------------------------------------------------------
+
+
+class Twist(Message):
+    stamp: Stamp
+    linear_x: Finite = Field(ge=-5.0, le=5.0, description="forward speed [m/s]")
+    angular_z: Finite = Field(ge=-20.0, le=20.0, description="yaw rate [rad/s], counter-clockwise positive")
+
+
+class Odometry(Message):
+    """Odom-frame pose of base_footprint and its body-frame twist."""
+
+    stamp: Stamp
+    x: Coord = Field(description="odom-frame x [m]")
+    y: Coord = Field(description="odom-frame y [m]")
+    yaw: Yaw
+    linear_x: Finite = Field(ge=-5.0, le=5.0, description="forward speed [m/s]")
+    angular_z: Finite = Field(ge=-20.0, le=20.0, description="yaw rate [rad/s]")
+
+
+class LaserScan(Message):
+    """A 2-D scan in the lidar frame; ranges[i] is at angle_min + i * angle_increment."""
+
+    stamp: Stamp
+    angle_min: Finite = Field(description="angle of the first ray [rad]")
+    angle_increment: Finite = Field(gt=0.0, description="angle between rays [rad]")
+    range_min: Finite = Field(ge=0.0, description="closest valid return [m]")
+    range_max: Finite = Field(gt=0.0, description="farthest valid return [m]")
+    ranges: list[Annotated[float, Field(ge=0.0, le=100.0, allow_inf_nan=False)] | None] = Field(
+        max_length=4096, description="range per ray [m]; null where the ray returned nothing"
+    )
+
+
+class Item(Message):
+    """One camera detection, in the original assessment's pixel convention."""
+
+    x: int = Field(ge=-2000, le=2000, description="int(320 - cx) [px], positive = left of image centre")
+    y: int = Field(ge=-2000, le=2000, description="int(240 - cy) [px], positive = above image centre")
+    diameter: int = Field(ge=0, le=2000, description="2 * int(r) of the enclosing circle [px]")
+    colour: Colour
+    value: int = Field(ge=0, le=1000, description="points scored when delivered")
+
+
+class ItemList(Message):
+    stamp: Stamp
+    items: list[Item] = Field(max_length=256)
+
+
+class CameraFrame(Message):
+    """A rendered camera image for the recorder (render mode only)."""
+
+    stamp: Stamp
+    width: int = Field(gt=0, le=4096)
+    height: int = Field(gt=0, le=4096)
+    jpeg_base64: str = Field(max_length=4_000_000, description="JPEG bytes, base64")
+
+
+class RobotPose(Message):
+    """Map-frame pose of base_footprint (the report's robot_position)."""
+
+    stamp: Stamp
+    x: Coord = Field(description="map-frame x [m]")
+    y: Coord = Field(description="map-frame y [m]")
+    yaw: Yaw
+    localised: bool = Field(True, description="false while the estimate is not trusted")
+
+
+# --- items -------------------------------------------------------------------------------
+
+
+class ItemHolder(Message):
+    robot_id: RobotId
+    holding_item: bool
+    item_colour: Colour | None = None
+    item_value: int = Field(0, ge=0, le=1000)
+
+
+class ItemHolders(Message):
+    stamp: Stamp
+    data: list[ItemHolder] = Field(max_length=16)
+
+
+class ItemLog(Message):
+    """Cumulative delivered items, as the original item manager's log."""
+
+    stamp: Stamp
+    red_count: int = Field(ge=0)
+    green_count: int = Field(ge=0)
+    blue_count: int = Field(ge=0)
+    total_count: int = Field(ge=0)
+    red_value: int = Field(ge=0)
+    green_value: int = Field(ge=0)
+    blue_value: int = Field(ge=0)
+    total_value: int = Field(ge=0)
+
+
+# --- navigation (NavigateToPose over the bus) ---------------------------------------------
+
+
+class NavGoal(Message):
+    goal_id: str = Field(min_length=1, max_length=64)
+    x: Coord = Field(description="map-frame goal x [m]")
+    y: Coord = Field(description="map-frame goal y [m]")
+    yaw: Yaw | None = Field(None, description="goal heading [rad]; null = any heading")
+    xy_tolerance: Finite = Field(0.25, gt=0.0, le=5.0, description="position tolerance [m]")
+    yaw_tolerance: Finite = Field(0.25, gt=0.0, le=7.0, description="heading tolerance [rad]")
+    time_limit: Finite | None = Field(None, gt=0.0, le=3600.0, description="abort after this long [s]; null = none")
+    behaviour: str = Field("", max_length=64, description="free-form tag, e.g. ITEM, HOME, SEARCH")
+
+
+class NavGoalResponse(Message):
+    goal_id: str
+    accepted: bool
+    reason: str = Field("", max_length=256)
+
+
+class NavCancel(Message):
+    goal_id: str | None = Field(None, max_length=64, description="null cancels whatever goal is active")
+
+
+class NavCancelResponse(Message):
+    goal_id: str | None
+    canceled: bool
+    reason: str = Field("", max_length=256)
+
+
+class NavFeedback(Message):
+    stamp: Stamp
+    goal_id: str
+    distance_remaining: Finite = Field(ge=0.0, description="along the current plan [m]")
+    estimated_time_remaining: Finite = Field(ge=0.0, description="[s]")
+    navigation_time: Finite = Field(ge=0.0, description="since the goal was accepted [s]")
+    number_of_recoveries: int = Field(ge=0)
+    x: Coord = Field(description="current map-frame x [m]")
+    y: Coord = Field(description="current map-frame y [m]")
+    yaw: Yaw
+
+
+class NavState(StrEnum):
+    ACTIVE = "ACTIVE"
+    SUCCEEDED = "SUCCEEDED"
+    ABORTED = "ABORTED"
+    CANCELED = "CANCELED"
+
+
+class NavReason(StrEnum):
+    NONE = "NONE"
+    NO_VALID_PATH = "NO_VALID_PATH"
+    START_OCCUPIED = "START_OCCUPIED"
+    GOAL_OCCUPIED = "GOAL_OCCUPIED"
+    FAILED_TO_MAKE_PROGRESS = "FAILED_TO_MAKE_PROGRESS"
+    TIMED_OUT = "TIMED_OUT"
+    PREEMPTED = "PREEMPTED"
+    CANCELED = "CANCELED"
+    NO_POSE = "NO_POSE"
+    ESTOP = "ESTOP"
+
+
+class NavStatus(Message):
+    stamp: Stamp
+    goal_id: str
+    state: NavState
+    reason: NavReason = NavReason.NONE
+    detail: str = Field("", max_length=256)
+
+
+class NavPlan(Message):
+    stamp: Stamp
+    goal_id: str
+    points: list[tuple[Coord, Coord]] = Field(max_length=10000, description="map-frame path [m]")
+
+
+# --- services ----------------------------------------------------------------------------
+
+
+class ItemAssessmentRequest(Message):
+    items: list[Item] = Field(max_length=256)
+    previous_value: int = Field(0, ge=0, le=1000, description="value of a failed previous goal; only better items qualify")
+    value_threshold: int = Field(0, ge=0, le=1000, description="items must be worth more than this")
+
+
+class ItemAssessmentReply(Message):
+    found: bool
+    item: Item | None = None
+    distance: Finite = Field(0.0, ge=0.0, description="from the camera [m]")
+    bearing: Finite = Field(0.0, ge=-4.0, le=4.0, description="relative to the robot's heading, left positive [rad]")
+    value: int = Field(0, ge=0)
+
+
+class RandomGoalRequest(Message):
+    robot_id: RobotId | None = None
+    x: Coord
+    y: Coord
+    yaw: Yaw = 0.0
+
+
+class RandomGoalReply(Message):
+    x: Coord
+    y: Coord
+    yaw: Yaw
+
+
+class ServiceError(Message):
+    """Replied instead of hanging when a queryable's handler fails or its request is invalid."""
+
+    error: str = Field(max_length=64, description="short code, e.g. BAD_REQUEST, HANDLER_FAILED")
+    detail: str = Field("", max_length=2048)
+
+
+# --- mission -----------------------------------------------------------------------------
+
+
+class FsmState(Message):
+    stamp: Stamp
+    robot_id: RobotId
+    state: str = Field(max_length=64)
+    previous: str | None = Field(None, max_length=64, description="set on a transition")
+    reason: str = Field("", max_length=256)
+    strategy: str = Field("seed", max_length=32)
+
+
+class EStop(Message):
+    stamp: Stamp = Field(0.0, description="sim time the sender saw [s], 0 when unknown")
+    engaged: bool
+    source: str = Field("", max_length=64)
+
+
+# --- ground truth (simulator -> recorder, tests, benchmarks; never robot logic) ---------------
+
+
+class RobotTruth(Message):
+    robot_id: RobotId
+    x: Coord
+    y: Coord
+    yaw: Yaw
+    holding: int | None = Field(None, description="id of the held item")
+    in_collision: bool = Field(False, description="touching a wall, obstacle or robot this step")
+    min_clearance: Finite = Field(0.0, description="body distance to the nearest wall, obstacle or robot [m]")
+
+
+class ItemTruth(Message):
+    item_id: int = Field(ge=0)
+    colour: Colour
+    value: int = Field(ge=0)
+    x: Coord
+    y: Coord
+    cluster: int = Field(ge=0)
+    held_by: RobotId | None = None
+
+
+class SimTruth(Message):
+    stamp: Stamp
+    robots: list[RobotTruth] = Field(max_length=16)
+    items: list[ItemTruth] = Field(max_length=512)
+    score: int = Field(ge=0)
+
+
+class MissionInfo(Message):
+    """Published once the simulator is up: what is being run."""
+
+    stamp: Stamp
+    robots: int = Field(ge=1, le=3)
+    seed: int
+    duration: Finite = Field(gt=0.0, description="mission length [sim s]")
+    obstacles: bool
+    camera: str
