@@ -294,11 +294,9 @@ class Bus:
         loop = self.loop
 
         def callback(sample: zenoh.Sample) -> None:
-            # zenoh thread: copy out and hand over, nothing more.
-            try:
+            # zenoh thread: copy out and hand over, nothing more (the loop may be closing).
+            with contextlib.suppress(RuntimeError):
                 loop.call_soon_threadsafe(on_payload, str(sample.key_expr), sample.payload.to_bytes())
-            except RuntimeError:  # loop closed during shutdown
-                pass
 
         return callback
 
@@ -326,10 +324,8 @@ class Bus:
         loop = self.loop
 
         def callback(sample: zenoh.Sample) -> None:
-            try:
+            with contextlib.suppress(RuntimeError):
                 loop.call_soon_threadsafe(watch._on_token, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
-            except RuntimeError:
-                pass
 
         watch._zsub = self.session.liveliness().declare_subscriber(self.key(rel), callback, history=True)
         self._declared.append(watch)
@@ -391,7 +387,9 @@ class Bus:
         except DecodeError as exc:
             raise QueryError(rel, "BAD_REPLY", str(exc)) from None
 
-    def serve(self, rel: str, request_type: type[M], handler: Callable[[M], Awaitable[BaseModel] | BaseModel]) -> zenoh.Queryable[None]:
+    def serve(
+        self, rel: str, request_type: type[M], handler: Callable[[M], Awaitable[BaseModel] | BaseModel]
+    ) -> zenoh.Queryable[None]:
         """Answer queries on `rel` with `handler`; a bad request or a failing handler gets a
         ServiceError reply (BAD_REQUEST / HANDLER_FAILED) instead of silence."""
         loop = self.loop
@@ -444,7 +442,7 @@ class Bus:
             log.warning("could not reply on %s: %s", rel, exc)
         finally:
             with contextlib.suppress(Exception):
-                query.drop()
+                query.drop()  # type: ignore[no-untyped-call]
 
     # --- lifecycle --------------------------------------------------------------------------
 
@@ -462,5 +460,5 @@ class Bus:
                     item.undeclare()
         for publisher in self._publishers.values():
             with contextlib.suppress(Exception):
-                publisher.undeclare()
+                publisher.undeclare()  # type: ignore[no-untyped-call]
         await asyncio.to_thread(self.session.close)

@@ -13,7 +13,8 @@ import logging
 import os
 import signal
 import sys
-from collections.abc import Awaitable, Callable
+from collections.abc import Callable, Coroutine
+from typing import Any
 
 from bus_schema import keys
 from bus_schema.bus import Bus
@@ -46,7 +47,7 @@ def setup_logging(service: str, robot: str | None = None, level: str | None = No
 async def serve_forever(
     settings: ZenohSettings,
     process: str,
-    main: Callable[[Bus, asyncio.Event], Awaitable[None]],
+    main: Callable[[Bus, asyncio.Event], Coroutine[Any, Any, None]],
 ) -> int:
     """Run `main` on a fresh Bus until it ends or a signal asks to stop; returns the exit code."""
     log = logging.getLogger(f"auro.{process}")
@@ -56,7 +57,7 @@ async def serve_forever(
         loop.add_signal_handler(sig, stop.set)
     async with Bus.open(settings) as bus:
         bus.declare_token(keys.alive(process))
-        task = asyncio.create_task(main(bus, stop), name=process)
+        task: asyncio.Task[None] = asyncio.create_task(main(bus, stop), name=process)
         stopper = asyncio.create_task(stop.wait())
         await asyncio.wait({task, stopper}, return_when=asyncio.FIRST_COMPLETED)
         stopper.cancel()
@@ -74,7 +75,7 @@ async def serve_forever(
     return 0
 
 
-def run(settings: ZenohSettings, process: str, main: Callable[[Bus, asyncio.Event], Awaitable[None]]) -> int:
+def run(settings: ZenohSettings, process: str, main: Callable[[Bus, asyncio.Event], Coroutine[Any, Any, None]]) -> int:
     """Entry point helper for `main()` functions: runs the loop, returns the exit code."""
     with contextlib.suppress(KeyboardInterrupt):
         return asyncio.run(serve_forever(settings, process, main))

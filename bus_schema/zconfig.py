@@ -77,7 +77,9 @@ def _split(value: str) -> tuple[str, ...]:
 
 def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("zenoh")
-    group.add_argument("--connect", help=f"comma-separated endpoints to connect to (default {DEFAULT_ROUTER}; env AURO_ZENOH_CONNECT)")
+    group.add_argument(
+        "--connect", help=f"comma-separated endpoints to connect to (default {DEFAULT_ROUTER}; env AURO_ZENOH_CONNECT)"
+    )
     group.add_argument("--listen", help="comma-separated endpoints to listen on (env AURO_ZENOH_LISTEN)")
     group.add_argument("--mode", choices=MODES, help="zenoh mode (default client; env AURO_ZENOH_MODE)")
     group.add_argument("--zenoh-config", type=Path, help="zenoh JSON5 config file to start from (env AURO_ZENOH_CONFIG)")
@@ -102,10 +104,7 @@ def settings_from_args(args: argparse.Namespace, env: Mapping[str, str] | None =
 
 def build_config(settings: ZenohSettings) -> zenoh.Config:
     """A zenoh.Config for `settings`, multicast scouting forced off."""
-    if settings.config_file is not None:
-        config = zenoh.Config.from_file(str(settings.config_file))
-    else:
-        config = zenoh.Config()
+    config = zenoh.Config.from_file(str(settings.config_file)) if settings.config_file else zenoh.Config()
     config.insert_json5("mode", json.dumps(settings.mode))
     if settings.connect:
         config.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))

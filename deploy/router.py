@@ -37,7 +37,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     log.info("router listening on tcp/127.0.0.1:%d", args.port)
     stop.wait()
-    session.close()
+    session.close()  # type: ignore[no-untyped-call]
     logging.getLogger("auro.router").info("router stopped")
     return 0
 
