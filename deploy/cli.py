@@ -1,0 +1,398 @@
+"""The `auro` command line: `auro up` runs a mission, `auro estop on|off`, `auro map DIR`.
+
+Each subcommand registers itself through a `register(subparsers)` function listed in
+`COMMANDS`, so further subcommands (bench, chaos) plug in the same way.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import math
+import os
+import re
+import shutil
+import signal
+import sys
+import time
+import uuid
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+from rich.logging import RichHandler
+
+from bus_schema import keys
+from bus_schema.bus import Bus
+from bus_schema.codec import ENCODING, encode
+from bus_schema.keys import DEFAULT_NAMESPACE
+from bus_schema.messages import Clock, EStop
+from bus_schema.world import MAX_ROBOTS, occupancy_grid, robot_ids
+from bus_schema.zconfig import DEFAULT_PORT, ZenohSettings
+from deploy import procfile
+from deploy.progress import MissionMonitor, PlainDisplay, RichDisplay, show
+from deploy.runner import SIMULATOR, Runner, RunnerConfig, RunResult, port_free, port_listening
+
+log = logging.getLogger("auro.cli")
+
+# What a previous run left in OUT; removed before a new run so results never mix.
+RUN_OUTPUTS = ("log.csv", "recording.rrd", "summary.json")
+RUN_DIRS = ("logs",)
+CAMERAS = ("fast", "render")
+EXIT_INTERRUPTED = 130
+
+Command = Callable[[argparse.Namespace, argparse.ArgumentParser], int]
+
+
+# --- value parsing (argparse `type=` functions raise ArgumentTypeError with the reason) ---------
+
+
+def _robots(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number 1..{MAX_ROBOTS}, got {text!r}") from None
+    if not 1 <= value <= MAX_ROBOTS:
+        raise argparse.ArgumentTypeError(f"must be 1..{MAX_ROBOTS}, got {value}")
+    return value
+
+
+def _positive_seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number of sim seconds, got {text!r}") from None
+    if not math.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive, finite number of sim seconds, got {text}")
+    return value
+
+
+def _speed(text: str) -> str:
+    if text == "max":
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be 'max' or a positive real-time factor such as 1 or 4.5, got {text!r}") from None
+    if not math.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"must be 'max' or a positive, finite real-time factor, got {text}")
+    return f"{value:g}"
+
+
+def _non_negative(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not math.isfinite(value) or value < 0:
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
+    return value
+
+
+def _port(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a TCP port number, got {text!r}") from None
+    if not 1 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"must be 1..65535, got {value}")
+    return value
+
+
+def _word(text: str) -> str:
+    if not re.match(r"^[A-Za-z0-9_\-]{1,32}$", text):
+        raise argparse.ArgumentTypeError(f"must be one word of letters, digits, _ or -, got {text!r}")
+    return text
+
+
+def _namespace() -> str:
+    return os.environ.get("AURO_NAMESPACE", DEFAULT_NAMESPACE)
+
+
+def writable_dir_problem(path: Path) -> str | None:
+    """Why `path` cannot serve as an output folder, or None. Creates it when missing."""
+    if path.exists() and not path.is_dir():
+        return f"{path} exists and is not a folder"
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / f".auro-write-test-{uuid.uuid4().hex[:8]}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        return f"{path} cannot be written: {exc.strerror or exc}"
+    return None
+
+
+def clean_outputs(out: Path) -> None:
+    """Remove what a previous run wrote into `out`, so results never mix."""
+    for name in RUN_OUTPUTS:
+        (out / name).unlink(missing_ok=True)
+    for name in RUN_DIRS:
+        if (out / name).is_dir():
+            shutil.rmtree(out / name)
+
+
+# --- auro up -----------------------------------------------------------------------------
+
+
+def _register_up(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "up",
+        help="run a mission: router, services, simulator; writes log.csv, recording.rrd, summary.json",
+        description="Run a mission: the zenoh router, every service of the Procfile, then the simulator.",
+    )
+    p.add_argument("--robots", type=_robots, default=1, help=f"fleet size 1..{MAX_ROBOTS} (default %(default)s)")
+    p.add_argument("--duration", type=_positive_seconds, default=300.0, help="mission length [sim s] (default %(default)g)")
+    p.add_argument("--seed", type=int, default=0, help="item placement seed (default %(default)s)")
+    p.add_argument("--speed", type=_speed, default="max", help="target real-time factor, or max (default %(default)s)")
+    p.add_argument("--out", type=Path, default=Path("out"), help="output folder (default %(default)s)")
+    p.add_argument("--camera", choices=CAMERAS, default="fast", help="camera mode: fast or render (default %(default)s)")
+    p.add_argument("--strategy", type=_word, default="seed", help="controller strategy (default %(default)s)")
+    p.add_argument("--no-obstacles", action="store_true", help="remove the four static obstacles")
+    p.add_argument("--odom-noise", type=_non_negative, default=None, help="odometry noise for the simulator (default: its own)")
+    p.add_argument("--port", type=_port, default=DEFAULT_PORT, help="router port on 127.0.0.1 (default %(default)s)")
+    p.add_argument("--procfile", type=Path, default=procfile.DEFAULT_PROCFILE, help="Procfile to run (default: deploy/Procfile)")
+    p.add_argument("--ready-timeout", type=_positive_seconds, default=90.0, help="wall seconds for services to come up")
+    p.set_defaults(func=cmd_up, subparser=p)
+
+
+def _params(args: argparse.Namespace, out: Path) -> dict[str, str]:
+    sim_extra = f"--odom-noise {args.odom_noise:g}" if args.odom_noise is not None else ""
+    return {
+        "robots": str(args.robots),
+        "seed": str(args.seed),
+        "duration": f"{args.duration:g}",
+        "speed": args.speed,
+        "camera": args.camera,
+        "strategy": args.strategy,
+        "out": str(out),
+        "obstacles_flag": "--no-obstacles" if args.no_obstacles else "",
+        "sim_extra": sim_extra,
+    }
+
+
+def _setup_cli_logging(console: Console | None, logfile: Path) -> None:
+    root = logging.getLogger()
+    root.handlers.clear()
+    root.setLevel(logging.INFO)
+    screen: logging.Handler
+    if console is not None:
+        screen = RichHandler(console=console, show_path=False, markup=False, log_time_format="%H:%M:%S")
+    else:
+        screen = logging.StreamHandler(sys.stderr)
+        screen.setFormatter(logging.Formatter("%(asctime)s %(levelname)-7s %(message)s", "%H:%M:%S"))
+    screen.setLevel(logging.INFO)
+    logfile.parent.mkdir(parents=True, exist_ok=True)
+    file_handler = logging.FileHandler(logfile, encoding="utf-8")
+    file_handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)-7s service=runner logger=%(name)s | %(message)s"))
+    root.addHandler(screen)
+    root.addHandler(file_handler)
+
+
+async def _run_mission(runner: Runner, monitor: MissionMonitor, console: Console | None) -> RunResult:
+    loop = asyncio.get_running_loop()
+    for sig, reason in ((signal.SIGINT, "interrupted"), (signal.SIGTERM, "terminated")):
+        loop.add_signal_handler(sig, runner.request_stop, reason, f"the runner received {sig.name}")
+    if console is not None:
+        display = show(RichDisplay(console, monitor.duration), monitor, RichDisplay.period)
+    else:
+        display = show(PlainDisplay(sys.stdout), monitor, 0.5)
+    shower = asyncio.create_task(display)
+    try:
+        return await runner.run()
+    finally:
+        shower.cancel()
+        await asyncio.gather(shower, return_exceptions=True)
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.remove_signal_handler(sig)
+
+
+def build_summary(
+    args: argparse.Namespace, result: RunResult, monitor: MissionMonitor, missing: list[str], out: Path
+) -> dict[str, Any]:
+    sim_seconds = monitor.sim_time
+    wall = result.mission_wall
+    return {
+        "robots": args.robots,
+        "seed": args.seed,
+        "duration": args.duration,
+        "speed": args.speed,
+        "strategy": args.strategy,
+        "camera": args.camera,
+        "obstacles": not args.no_obstacles,
+        "odom_noise": args.odom_noise,
+        "sim_seconds": round(sim_seconds, 4),
+        "wall_seconds": round(wall, 3),
+        "real_time_factor": round(sim_seconds / wall, 4) if wall > 0 else 0.0,
+        "startup_seconds": round((result.sim_started or result.ended) - result.started, 3),
+        "total_wall_seconds": round(result.ended - result.started, 3),
+        "score": monitor.score,
+        "items": monitor.items(),
+        "restarts": result.restarts,
+        "exit_reason": result.reason,
+        "exit_detail": result.detail,
+        "exit_code": result.exit_code,
+        "simulator_exit_code": result.sim_returncode,
+        "missing_processes": missing,
+        "port": args.port,
+        "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "outputs": {name: str(out / name) for name in RUN_OUTPUTS} | {"logs": str(out / "logs")},
+    }
+
+
+def cmd_up(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    if not port_free(args.port):
+        parser.error(f"--port {args.port}: 127.0.0.1:{args.port} is already in use (another `auro up` or router?)")
+    try:
+        entries = procfile.load(args.procfile)
+    except procfile.ProcfileError as exc:
+        parser.error(f"--procfile: {exc}")
+    out = args.out.expanduser().resolve()
+    problem = writable_dir_problem(out)
+    if problem:
+        parser.error(f"--out: {problem}")
+    try:
+        specs = procfile.expand(entries, _params(args, out), robot_ids(args.robots))
+    except procfile.ProcfileError as exc:
+        parser.error(f"--procfile: {exc}")
+    runnable, missing = procfile.split_available(specs)
+    if any(s.name == SIMULATOR for s in missing):
+        why = "the simulator module is not installed (python -m simulator); nothing can run the mission"
+        print(f"auro up: {why}", file=sys.stderr)
+        return 1
+    if not any(s.name == SIMULATOR for s in runnable):
+        parser.error(f"--procfile: {args.procfile} has no {SIMULATOR!r} entry")
+
+    clean_outputs(out)
+    console = Console() if sys.stdout.isatty() else None
+    _setup_cli_logging(console, out / "logs" / "runner.log")
+    for spec in missing:
+        log.warning("not available yet, running without %s: module %s cannot be found", spec.name, spec.module)
+
+    monitor = MissionMonitor(args.duration)
+    config = RunnerConfig(port=args.port, out=out, namespace=_namespace(), ready_timeout=args.ready_timeout)
+    runner = Runner(runnable, config, on_bus=monitor.attach)
+    log.info(
+        "auro up: %d robot(s), %g sim s, seed %d, speed %s, camera %s, %d process(es) -> %s",
+        args.robots, args.duration, args.seed, args.speed, args.camera, len(runnable) + 1, out,
+    )  # fmt: skip
+    result = asyncio.run(_run_mission(runner, monitor, console))
+
+    summary = build_summary(args, result, monitor, [s.name for s in missing], out)
+    summary_path = out / "summary.json"
+    summary_path.write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+
+    items = ", ".join(f"{c} {v['count']} ({v['value']})" for c, v in summary["items"].items())
+    print(f"{result.reason}: {result.detail}")
+    print(f"score {summary['score']}  [{items}]  sim {summary['sim_seconds']:g} s in {summary['wall_seconds']:g} s wall")
+    restarted = {k: v for k, v in result.restarts.items() if v}
+    if restarted:
+        print("restarts: " + ", ".join(f"{k} {v}" for k, v in restarted.items()))
+    for name in ("log.csv", "recording.rrd", "summary.json"):
+        path = out / name
+        print(f"{name:<14} {path}" + ("" if path.exists() else "  (not written)"))
+    if result.reason in ("interrupted", "terminated"):
+        return EXIT_INTERRUPTED
+    return result.exit_code
+
+
+# --- auro estop ----------------------------------------------------------------------------
+
+
+def _register_estop(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("estop", help="engage or release the emergency stop of a running mission")
+    p.add_argument("state", choices=("on", "off"), help="on engages, off releases")
+    p.add_argument("--port", type=_port, default=DEFAULT_PORT, help="router port on 127.0.0.1 (default %(default)s)")
+    p.add_argument("--source", type=_word, default="cli", help="who engages it (default %(default)s)")
+    p.set_defaults(func=cmd_estop, subparser=p)
+
+
+def _matching(publisher: Any) -> bool:
+    # zenoh-python 1.x returns a MatchingStatus object; its stub says bool.
+    status = publisher.matching_status
+    return bool(getattr(status, "matching", status))
+
+
+async def publish_estop(port: int, namespace: str, engaged: bool, source: str, timeout: float = 3.0) -> bool:
+    """Publish one EStop; True when a subscriber was matched before publishing."""
+    settings = ZenohSettings(connect=(f"tcp/127.0.0.1:{port}",), namespace=namespace)
+    async with Bus.open(settings) as bus:
+        clock = bus.latest(keys.CLOCK, Clock)
+        publisher = bus.session.declare_publisher(bus.key(keys.ESTOP), encoding=ENCODING)
+        deadline = time.monotonic() + timeout
+        # Polled: a matching listener would fire on zenoh's thread for a one-shot tool.
+        while not _matching(publisher) and time.monotonic() < deadline:  # noqa: ASYNC110
+            await asyncio.sleep(0.05)
+        matched = _matching(publisher)
+        try:
+            stamp = (await clock.first(0.5)).stamp
+        except TimeoutError:
+            stamp = 0.0
+        publisher.put(encode(EStop(stamp=stamp, engaged=engaged, source=source)))
+        await asyncio.sleep(0.1)  # let the sample leave before the session closes
+        publisher.undeclare()  # type: ignore[no-untyped-call]
+    return matched
+
+
+def cmd_estop(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    if not port_listening(args.port):
+        print(f"auro estop: no router listens on 127.0.0.1:{args.port}; is `auro up` running?", file=sys.stderr)
+        return 1
+    engaged = args.state == "on"
+    matched = asyncio.run(publish_estop(args.port, _namespace(), engaged, args.source))
+    note = "" if matched else " (warning: nothing subscribes to estop)"
+    print(f"emergency stop {'engaged' if engaged else 'released'}{note}")
+    return 0
+
+
+# --- auro map ------------------------------------------------------------------------------
+
+
+def _register_map(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("map", help="export the occupancy map as a ROS map_server PGM + YAML")
+    p.add_argument("dir", type=Path, help="folder to write map.pgm and map.yaml into")
+    p.add_argument("--no-obstacles", action="store_true", help="the map without the four static obstacles")
+    p.add_argument("--name", type=_word, default="map", help="file name stem (default %(default)s)")
+    p.set_defaults(func=cmd_map, subparser=p)
+
+
+def cmd_map(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    problem = writable_dir_problem(args.dir)
+    if problem:
+        parser.error(f"DIR: {problem}")
+    yaml = occupancy_grid(with_obstacles=not args.no_obstacles).write_pgm(args.dir, args.name)
+    print(f"map written: {yaml.with_suffix('.pgm')} and {yaml}")
+    return 0
+
+
+# --- entry point ---------------------------------------------------------------------------
+
+COMMANDS: list[Callable[[argparse._SubParsersAction[argparse.ArgumentParser]], None]] = [
+    _register_up,
+    _register_estop,
+    _register_map,
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="auro", description="AURO item-collection fleet over zenoh.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for register in COMMANDS:
+        register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    func: Command = args.func
+    # Each subcommand refuses bad values with its own usage line.
+    subparser: argparse.ArgumentParser = args.subparser
+    return func(args, subparser)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
