@@ -42,7 +42,7 @@ log = logging.getLogger("auro.cli")
 RUN_OUTPUTS = ("log.csv", "recording.rrd", "summary.json")
 RUN_DIRS = ("logs",)
 CAMERAS = ("fast", "render")
-EXIT_INTERRUPTED = 130
+EXIT_ON_SIGNAL = {"interrupted": 128 + signal.SIGINT, "terminated": 128 + signal.SIGTERM}  # shell convention
 
 Command = Callable[[argparse.Namespace, argparse.ArgumentParser], int]
 
@@ -294,9 +294,7 @@ def cmd_up(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     for name in ("log.csv", "recording.rrd", "summary.json"):
         path = out / name
         print(f"{name:<14} {path}" + ("" if path.exists() else "  (not written)"))
-    if result.reason in ("interrupted", "terminated"):
-        return EXIT_INTERRUPTED
-    return result.exit_code
+    return EXIT_ON_SIGNAL.get(result.reason, result.exit_code)
 
 
 # --- auro estop ----------------------------------------------------------------------------
