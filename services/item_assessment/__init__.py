@@ -1,0 +1,1 @@
+"""The report's Item Assessment service: camera geometry picks the nearest worthwhile item."""

@@ -1,0 +1,1 @@
+"""The original data logger: one CSV row per item_log message."""

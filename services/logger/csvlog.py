@@ -1,0 +1,129 @@
+"""An append-only CSV of the item log that survives restarts and crashes.
+
+The columns are the original assessment's data logger's plus `sim_time`. A logger that starts on
+an existing file appends: it keeps the header and every complete row and continues the counter
+after the last row. A crash can leave a torn last line (no newline); that fragment is not a row,
+so it is moved to `<name>.torn` (kept for inspection, never silently lost) and cut from the CSV
+before appending, which keeps every line of the CSV a whole row. Rows are flushed one by one;
+fsync runs at most every `fsync_period` seconds of wall time (durability against power loss is
+a wall-clock matter, unlike everything that happens in the mission) and on close.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from pathlib import Path
+from typing import IO
+
+from bus_schema.messages import ItemLog
+
+COLUMNS = (
+    "counter", "red_count", "green_count", "blue_count", "total_count",
+    "red_value", "green_value", "blue_value", "total_value", "sim_time",
+)  # fmt: skip
+HEADER = ",".join(COLUMNS)
+
+log = logging.getLogger("auro.logger")
+
+
+class LogFormatError(RuntimeError):
+    """The existing file is not an item log this logger may append to."""
+
+
+def format_row(counter: int, msg: ItemLog) -> str:
+    return (
+        f"{counter},{msg.red_count},{msg.green_count},{msg.blue_count},{msg.total_count},"
+        f"{msg.red_value},{msg.green_value},{msg.blue_value},{msg.total_value},{msg.stamp:.3f}"
+    )
+
+
+def _last_counter(lines: list[str]) -> int:
+    """The counter of the last complete row (0 when there is none)."""
+    for line in reversed(lines):
+        first = line.split(",", 1)[0].strip()
+        if first.isdigit():
+            return int(first)
+    return 0
+
+
+class CsvLog:
+    """The item log file at `path`; `open()` recovers an existing file, `append()` writes a row."""
+
+    def __init__(self, path: Path, fsync_period: float = 1.0) -> None:
+        self.path = path
+        self.fsync_period = fsync_period  # wall [s]
+        self.counter = 0  # counter of the last row written
+        self.torn: str | None = None  # fragment recovered on open, if any
+        self._file: IO[str] | None = None
+        self._last_fsync = 0.0
+        self._dirty = False
+
+    def open(self) -> CsvLog:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        needs_header = True
+        if self.path.exists() and self.path.stat().st_size > 0:
+            needs_header = self._recover()
+        self._file = self.path.open("a", encoding="utf-8", newline="")
+        if needs_header:
+            self._file.write(HEADER + "\n")
+            self._file.flush()
+            self._dirty = True
+        return self
+
+    def _recover(self) -> bool:
+        """Prepare an existing file for appending; returns True when it still needs the header."""
+        data = self.path.read_bytes()
+        end = data.rfind(b"\n") + 1
+        if end < len(data):
+            fragment = data[end:]
+            self.torn = fragment.decode("utf-8", "replace")
+            with self.path.with_name(self.path.name + ".torn").open("ab") as keep:
+                keep.write(fragment + b"\n")
+            with self.path.open("r+b") as f:
+                f.truncate(end)
+                f.flush()
+                os.fsync(f.fileno())
+            log.warning("%s ended in a torn line %r; moved it to %s.torn", self.path, self.torn[:80], self.path.name)
+        lines = data[:end].decode("utf-8", "replace").splitlines()
+        if not lines:
+            return True
+        if lines[0].strip() != HEADER:
+            raise LogFormatError(f"{self.path} does not start with the item log header {HEADER!r}")
+        self.counter = _last_counter(lines[1:])
+        log.info("appending to %s after row %d", self.path, self.counter)
+        return False
+
+    def append(self, msg: ItemLog) -> str:
+        """Write one row for `msg` and flush it; returns the row."""
+        if self._file is None:
+            raise RuntimeError("CsvLog.append before open")
+        self.counter += 1
+        row = format_row(self.counter, msg)
+        self._file.write(row + "\n")
+        self._file.flush()
+        self._dirty = True
+        now = time.monotonic()
+        if now - self._last_fsync >= self.fsync_period:
+            self.sync()
+        return row
+
+    def sync(self) -> None:
+        if self._file is not None and self._dirty:
+            os.fsync(self._file.fileno())
+            self._dirty = False
+            self._last_fsync = time.monotonic()
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.flush()
+            self.sync()
+            self._file.close()
+            self._file = None
+
+    def __enter__(self) -> CsvLog:
+        return self.open()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

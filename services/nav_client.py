@@ -1,0 +1,121 @@
+"""An async NavigateToPose client over the bus, as Nav2's BasicNavigator / ActionClient.
+
+A goal is sent by a query to `{robot}/nav/goal` (NavGoal -> NavGoalResponse); the navigator then
+publishes `{robot}/nav/feedback` and `{robot}/nav/status` (ACTIVE, then one final SUCCEEDED /
+ABORTED / CANCELED) and answers cancels on `{robot}/nav/cancel`. Status arrives on a reliable
+subscription so the final status of a goal is never skipped; feedback is latest-only. Everything
+is filtered by goal_id, so late messages about an older goal never leak into the current one.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import uuid
+from collections import OrderedDict
+
+from bus_schema import keys
+from bus_schema.bus import Bus, Envelope
+from bus_schema.messages import (
+    NavCancel,
+    NavCancelResponse,
+    NavFeedback,
+    NavGoal,
+    NavGoalResponse,
+    NavState,
+    NavStatus,
+)
+
+TERMINAL = frozenset({NavState.SUCCEEDED, NavState.ABORTED, NavState.CANCELED})
+_KEEP = 64  # goals whose status / feedback are remembered
+
+
+class NavClient:
+    """NavigateToPose client for one robot. Create it inside the running event loop."""
+
+    def __init__(self, bus: Bus, robot: str, goal_timeout: float = 2.0) -> None:
+        self.bus = bus
+        self.robot = robot
+        self.goal_timeout = goal_timeout  # wall [s] to wait for the goal / cancel reply
+        self._nonce = uuid.uuid4().hex[:6]
+        self._ids = itertools.count(1)
+        self._status: OrderedDict[str, NavStatus] = OrderedDict()
+        self._feedback: OrderedDict[str, NavFeedback] = OrderedDict()
+        self._fresh: list[NavStatus] = []
+        self._status_sub = bus.reliable(keys.nav_status(robot), NavStatus, maxsize=256)
+        self._feedback_sub = bus.latest(keys.nav_feedback(robot), NavFeedback)
+        self._feedback_sub.on_update.append(self._on_feedback)
+
+    # --- ids and bookkeeping -----------------------------------------------------------------
+
+    def new_goal_id(self, tag: str = "") -> str:
+        """A goal id unique to this client (a restarted client never reuses one)."""
+        suffix = f"-{tag.lower()}" if tag else ""
+        return f"{self.robot}-{self._nonce}-{next(self._ids)}{suffix}"[:64]
+
+    def _remember(self, store: OrderedDict[str, NavStatus] | OrderedDict[str, NavFeedback], goal_id: str, msg: object) -> None:
+        store[goal_id] = msg  # type: ignore[assignment]
+        store.move_to_end(goal_id)
+        while len(store) > _KEEP:
+            store.popitem(last=False)
+
+    def _on_feedback(self, env: Envelope[NavFeedback]) -> None:
+        self._remember(self._feedback, env.msg.goal_id, env.msg)
+
+    def _ingest(self, status: NavStatus) -> None:
+        known = self._status.get(status.goal_id)
+        if known is not None and known.state in TERMINAL:
+            return  # a final status is sticky: a late ACTIVE for an ended goal is ignored
+        self._remember(self._status, status.goal_id, status)
+        self._fresh.append(status)
+
+    def poll(self) -> list[NavStatus]:
+        """Drain the status queue; returns the statuses received since the last call, in order."""
+        while (env := self._status_sub.get_nowait()) is not None:
+            self._ingest(env.msg)
+        fresh, self._fresh = self._fresh, []
+        return fresh
+
+    def status(self, goal_id: str) -> NavStatus | None:
+        """The newest status of `goal_id` seen by `poll`."""
+        return self._status.get(goal_id)
+
+    def feedback(self, goal_id: str) -> NavFeedback | None:
+        """The newest feedback about `goal_id`."""
+        return self._feedback.get(goal_id)
+
+    # --- requests ------------------------------------------------------------------------------
+
+    async def send_goal(self, goal: NavGoal) -> NavGoalResponse:
+        """Send `goal`; returns the navigator's answer. Raises QueryTimeout / QueryError."""
+        response = await self.bus.query(keys.nav_goal(self.robot), goal, NavGoalResponse, timeout=self.goal_timeout)
+        if response.goal_id != goal.goal_id:
+            return NavGoalResponse(goal_id=goal.goal_id, accepted=False, reason=f"navigator answered for {response.goal_id}")
+        return response
+
+    async def cancel(self, goal_id: str | None) -> NavCancelResponse:
+        """Ask the navigator to cancel `goal_id` (None: whatever is active). Raises QueryTimeout / QueryError."""
+        return await self.bus.query(
+            keys.nav_cancel(self.robot), NavCancel(goal_id=goal_id), NavCancelResponse, timeout=self.goal_timeout
+        )
+
+    async def wait_result(self, goal_id: str, timeout: float | None = None) -> NavStatus:
+        """Wait for the final status of `goal_id` (wall `timeout` [s]); raises TimeoutError.
+
+        Statuses consumed here are still returned by the next `poll`.
+        """
+
+        async def _wait() -> NavStatus:
+            while True:
+                while (env := self._status_sub.get_nowait()) is not None:
+                    self._ingest(env.msg)
+                status = self._status.get(goal_id)
+                if status is not None and status.state in TERMINAL:
+                    return status
+                self._ingest((await self._status_sub.recv()).msg)
+
+        return await asyncio.wait_for(_wait(), timeout)
+
+    def close(self) -> None:
+        self._status_sub.close()
+        self._feedback_sub.close()
