@@ -1,0 +1,188 @@
+"""The pybullet arena: walls, obstacles, floor and home patch built from `bus_schema.world`
+shapes, robot bodies, visual-only item spheres, and the geometric queries the simulator needs
+(contact distances, lidar and occlusion ray batches, camera rendering).
+
+pybullet runs headless (DIRECT) and is never stepped: robots are kinematic bodies placed by the
+simulator, which asks pybullet only for distances and rays. That keeps every run deterministic.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import numpy.typing as npt
+import pybullet as pb
+
+from bus_schema import world
+
+FloatArray = npt.NDArray[np.float64]
+
+FLOOR_GREY = (0.5, 0.5, 0.5)
+MAGENTA = (1.0, 0.0, 1.0)
+ITEM_RGB = {"RED": (1.0, 0.0, 0.0), "GREEN": (0.0, 1.0, 0.0), "BLUE": (0.0, 0.0, 1.0)}
+HIDDEN_Z = -5.0  # held items are parked under the floor [m]
+BODY_Z = (0.0, world.BODY_HEIGHT)  # robot body box vertical extent [m]
+NEAR, FAR = 0.01, 12.0  # camera clip planes [m]
+
+
+def _quat(yaw: float) -> tuple[float, float, float, float]:
+    return (0.0, 0.0, math.sin(yaw / 2.0), math.cos(yaw / 2.0))
+
+
+class Arena:
+    """One pybullet DIRECT client holding the world; close() disconnects it."""
+
+    def __init__(self, robot_count: int, with_obstacles: bool = True) -> None:
+        self.client = pb.connect(pb.DIRECT)
+        self.with_obstacles = with_obstacles
+        c = self.client
+        self.static_ids: list[int] = []
+        for shape in world.static_shapes(with_obstacles):
+            rgba = [*shape.colour, 1.0]
+            pos = (shape.cx, shape.cy, shape.height / 2.0)
+            if isinstance(shape, world.Box):
+                half = [shape.hx, shape.hy, shape.height / 2.0]
+                col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=c)
+                vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=half, rgbaColor=rgba, physicsClientId=c)
+                orn = _quat(shape.yaw)
+            else:
+                col = pb.createCollisionShape(pb.GEOM_CYLINDER, radius=shape.radius, height=shape.height, physicsClientId=c)
+                vis = pb.createVisualShape(
+                    pb.GEOM_CYLINDER, radius=shape.radius, length=shape.height, rgbaColor=rgba, physicsClientId=c
+                )
+                orn = _quat(0.0)
+            self.static_ids.append(pb.createMultiBody(0.0, col, vis, pos, orn, physicsClientId=c))
+        # Floor and home patch are visual only: robots never touch them, rays never need them.
+        (x0, x1), (y0, y1) = world.INTERIOR_X, world.INTERIOR_Y
+        self._visual_box(((x0 + x1) / 2, (y0 + y1) / 2, -0.005), ((x1 - x0) / 2 + 0.5, (y1 - y0) / 2 + 0.5, 0.005), FLOOR_GREY)
+        hx0, hx1 = max(world.HOME_X[0], x0), world.HOME_X[1]
+        hy0, hy1 = max(world.HOME_Y[0], y0), min(world.HOME_Y[1], y1)
+        self._visual_box(((hx0 + hx1) / 2, (hy0 + hy1) / 2, 0.0005), ((hx1 - hx0) / 2, (hy1 - hy0) / 2, 0.0005), world.CYAN)
+
+        bx, by = world.BODY_SIZE
+        half = [bx / 2, by / 2, (BODY_Z[1] - BODY_Z[0]) / 2]
+        frame = [world.BODY_OFFSET_X, 0.0, (BODY_Z[0] + BODY_Z[1]) / 2]
+        self.robot_ids: list[int] = []
+        for _ in range(robot_count):
+            col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, collisionFramePosition=frame, physicsClientId=c)
+            vis = pb.createVisualShape(
+                pb.GEOM_BOX, halfExtents=half, visualFramePosition=frame, rgbaColor=[*MAGENTA, 1.0], physicsClientId=c
+            )
+            self.robot_ids.append(pb.createMultiBody(0.0, col, vis, (0.0, 0.0, 0.0), physicsClientId=c))
+        self._item_vis = {
+            colour: pb.createVisualShape(pb.GEOM_SPHERE, radius=world.ITEM_DIAMETER / 2, rgbaColor=[*rgb, 1.0], physicsClientId=c)
+            for colour, rgb in ITEM_RGB.items()
+        }
+        self.item_bodies: dict[int, int] = {}
+        self._item_colour: dict[int, str] = {}
+        vfov = 2.0 * math.atan(math.tan(world.CAMERA_HFOV / 2) * world.CAMERA_HEIGHT / world.CAMERA_WIDTH)
+        self._projection = pb.computeProjectionMatrixFOV(
+            math.degrees(vfov), world.CAMERA_WIDTH / world.CAMERA_HEIGHT, NEAR, FAR, physicsClientId=c
+        )
+        angles = np.arange(world.LIDAR_SAMPLES) * (2.0 * math.pi / world.LIDAR_SAMPLES)
+        self._lidar_angles = angles
+
+    def _visual_box(self, centre: Sequence[float], half: Sequence[float], rgb: Sequence[float]) -> int:
+        vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=list(half), rgbaColor=[*rgb, 1.0], physicsClientId=self.client)
+        return int(pb.createMultiBody(0.0, -1, vis, list(centre), physicsClientId=self.client))
+
+    def close(self) -> None:
+        if self.client >= 0:
+            pb.disconnect(physicsClientId=self.client)
+            self.client = -1
+
+    # --- robots ---------------------------------------------------------------------------
+
+    def place_robot(self, index: int, x: float, y: float, yaw: float) -> None:
+        pb.resetBasePositionAndOrientation(self.robot_ids[index], (x, y, 0.0), _quat(yaw), physicsClientId=self.client)
+
+    def contact(self, index: int, reach: float) -> tuple[float, tuple[float, float, float] | None]:
+        """Smallest body distance [m] of robot `index` to anything within `reach` [m] (inf if
+        none), and the contact normal pointing from that obstacle towards the robot."""
+        body = self.robot_ids[index]
+        best = math.inf
+        normal: tuple[float, float, float] | None = None
+        for other in (*self.static_ids, *self.robot_ids):
+            if other == body:
+                continue
+            for point in pb.getClosestPoints(body, other, reach, physicsClientId=self.client):
+                if point[8] < best:
+                    best = float(point[8])
+                    # point[7] is the normal on B pointing towards A (the robot).
+                    normal = (float(point[7][0]), float(point[7][1]), float(point[7][2]))
+        return best, normal
+
+    # --- items ----------------------------------------------------------------------------
+
+    def add_item(self, item_id: int, colour: str) -> None:
+        self.item_bodies[item_id] = pb.createMultiBody(
+            0.0, -1, self._item_vis[colour], (0.0, 0.0, HIDDEN_Z), physicsClientId=self.client
+        )
+        self._item_colour[item_id] = colour
+
+    def place_item(self, item_id: int, x: float, y: float, visible: bool) -> None:
+        z = world.ITEM_Z if visible else HIDDEN_Z
+        pb.resetBasePositionAndOrientation(self.item_bodies[item_id], (x, y, z), _quat(0.0), physicsClientId=self.client)
+
+    # --- rays -----------------------------------------------------------------------------
+
+    def ray_fractions(self, starts: FloatArray, ends: FloatArray) -> FloatArray:
+        """Hit fraction along each ray from starts[i] to ends[i]; 1.0 where nothing is hit.
+        Items have no collision shape, so rays see walls, obstacles and robots only."""
+        hits = pb.rayTestBatch(starts.tolist(), ends.tolist(), physicsClientId=self.client)
+        return np.array([h[2] if h[0] >= 0 else 1.0 for h in hits], dtype=np.float64)
+
+    def lidar(self, pose: tuple[float, float, float]) -> list[float | None]:
+        """360 ranges [m] from the lidar mount, counter-clockwise from straight ahead; None
+        outside range_min..range_max. The ray origin lies inside the robot's own box, which
+        Bullet's ray test does not report, so a robot never sees itself."""
+        x, y, yaw = pose
+        lx, ly, lz = world.LIDAR_POSITION
+        c, s = math.cos(yaw), math.sin(yaw)
+        ox, oy = x + c * lx - s * ly, y + s * lx + c * ly
+        rmin, rmax = world.LIDAR_RANGE
+        a = self._lidar_angles + yaw
+        n = a.size
+        starts = np.empty((n, 3))
+        starts[:, 0], starts[:, 1], starts[:, 2] = ox, oy, lz
+        ends = np.empty((n, 3))
+        ends[:, 0] = ox + rmax * np.cos(a)
+        ends[:, 1] = oy + rmax * np.sin(a)
+        ends[:, 2] = lz
+        ranges = self.ray_fractions(starts, ends) * rmax
+        return [round(float(r), 4) if rmin <= r < rmax - 1e-6 else None for r in ranges]
+
+    # --- camera ---------------------------------------------------------------------------
+
+    @staticmethod
+    def camera_pose(pose: tuple[float, float, float]) -> tuple[float, float, float, float]:
+        """World position (x, y, z) [m] and yaw [rad] of the camera of a robot at `pose`."""
+        x, y, yaw = pose
+        cx, cy, cz = world.CAMERA_POSITION
+        c, s = math.cos(yaw), math.sin(yaw)
+        return (x + c * cx - s * cy, y + s * cx + c * cy, cz, yaw)
+
+    def render(self, pose: tuple[float, float, float]) -> npt.NDArray[np.uint8]:
+        """The robot camera's RGB image (480 x 640 x 3, row 0 at the top)."""
+        ex, ey, ez, yaw = self.camera_pose(pose)
+        view = pb.computeViewMatrix(
+            (ex, ey, ez), (ex + math.cos(yaw), ey + math.sin(yaw), ez), (0.0, 0.0, 1.0), physicsClientId=self.client
+        )
+        _, _, rgba, _, _ = pb.getCameraImage(
+            world.CAMERA_WIDTH,
+            world.CAMERA_HEIGHT,
+            view,
+            self._projection,
+            lightDirection=(0.4, 0.3, 1.0),
+            shadow=0,
+            lightAmbientCoeff=0.6,
+            lightDiffuseCoeff=0.4,
+            lightSpecularCoeff=0.0,
+            renderer=pb.ER_TINY_RENDERER,
+            flags=pb.ER_NO_SEGMENTATION_MASK,
+            physicsClientId=self.client,
+        )
+        image = np.asarray(rgba, dtype=np.uint8).reshape(world.CAMERA_HEIGHT, world.CAMERA_WIDTH, 4)
+        return np.ascontiguousarray(image[:, :, :3])

@@ -1,0 +1,179 @@
+"""Item detection from the robot camera, in the original assessment's pixel convention.
+
+`detect_items` is the original sensor's OpenCV pipeline on a rendered RGB image: HSV
+thresholds per colour, external contours kept when their 1 %-of-perimeter polygon is convex
+with more than 8 vertices and they do not touch the image border, then minEnclosingCircle.
+`project_spheres` + `resolve_overlaps` give the same output analytically (the "fast" camera):
+each sphere's silhouette is projected through the pinhole model and enclosed the same way,
+spheres that would touch the border, be too small to pass the polygon test, or be partly hidden
+behind a nearer item are dropped. Occlusion by walls, obstacles and robots is left to the
+caller's ray tests. Pure numpy and OpenCV; no bus.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from bus_schema import world
+from bus_schema.messages import ITEM_VALUES, Colour
+
+W, H = world.CAMERA_WIDTH, world.CAMERA_HEIGHT
+F = world.FOCAL_LENGTH  # [px]
+
+# OpenCV hue is 0..180. Saturation and value bounds are shared by every colour.
+HUE_RANGES: dict[Colour, tuple[tuple[int, int], ...]] = {
+    Colour.RED: ((0, 10), (170, 180)),
+    Colour.GREEN: ((45, 85),),
+    Colour.BLUE: ((110, 130),),
+}
+S_RANGE = (100, 255)
+V_RANGE = (20, 255)
+MIN_VERTICES = 9  # "more than 8"
+POLY_EPSILON = 0.01  # of the contour perimeter
+
+# The rasterised contour runs through boundary pixel centres, about half a pixel inside the
+# true silhouette, and a disc smaller than this many pixels across fails the vertex test.
+# Both figures are calibrated against the render pipeline (tests/test_sim_detection.py).
+CONTOUR_INSET = 0.5  # [px]
+MIN_RENDER_DIAMETER = 7.0  # [px]
+SILHOUETTE_POINTS = 32
+
+
+@dataclass(frozen=True)
+class Detection:
+    x: int  # int(320 - cx) [px], positive = left of centre
+    y: int  # int(240 - cy) [px], positive = above centre
+    diameter: int  # 2 * int(r) [px]
+    colour: Colour
+
+    @property
+    def value(self) -> int:
+        return ITEM_VALUES[self.colour]
+
+
+def _detection(cx: float, cy: float, r: float, colour: Colour) -> Detection:
+    return Detection(int(W / 2 - cx), int(H / 2 - cy), 2 * int(r), colour)
+
+
+# --- render pipeline ---------------------------------------------------------------------
+
+
+def colour_mask(hsv: npt.NDArray[np.uint8], colour: Colour) -> npt.NDArray[np.uint8]:
+    mask: npt.NDArray[np.uint8] = np.zeros(hsv.shape[:2], dtype=np.uint8)
+    for lo, hi in HUE_RANGES[colour]:
+        band = cv2.inRange(hsv, (lo, S_RANGE[0], V_RANGE[0]), (hi, S_RANGE[1], V_RANGE[1]))
+        mask = np.asarray(cv2.bitwise_or(mask, band), dtype=np.uint8)
+    return mask
+
+
+def detect_items(rgb: npt.NDArray[np.uint8]) -> list[Detection]:
+    """Items seen in an RGB image (H x W x 3, row 0 at the top), in colour order RED, GREEN, BLUE."""
+    hsv: npt.NDArray[np.uint8] = np.asarray(cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV), dtype=np.uint8)
+    height, width = rgb.shape[:2]
+    found: list[Detection] = []
+    for colour in (Colour.RED, Colour.GREEN, Colour.BLUE):
+        contours, _ = cv2.findContours(colour_mask(hsv, colour), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        for contour in contours:
+            bx, by, bw, bh = cv2.boundingRect(contour)
+            if bx <= 0 or by <= 0 or bx + bw >= width or by + bh >= height:
+                continue
+            approx = cv2.approxPolyDP(contour, POLY_EPSILON * cv2.arcLength(contour, True), True)
+            if len(approx) < MIN_VERTICES or not cv2.isContourConvex(approx):
+                continue
+            (cx, cy), r = cv2.minEnclosingCircle(contour)
+            found.append(_detection(cx, cy, r, colour))
+    return found
+
+
+# --- analytic ("fast") pipeline ------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Projection:
+    """One sphere's image: centre (cx, cy) and radius r in pixel-index coordinates [px]."""
+
+    index: int  # into the caller's sphere array
+    colour: Colour
+    depth: float  # camera to sphere centre [m]
+    cx: float
+    cy: float
+    r: float
+
+    def detection(self) -> Detection:
+        return _detection(self.cx, self.cy, self.r, self.colour)
+
+
+def to_camera(camera: tuple[float, float, float, float], points: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """World points (N x 3) in the camera frame: x forward, y left, z up [m]."""
+    x, y, z, yaw = camera
+    c, s = math.cos(yaw), math.sin(yaw)
+    d = points - np.array([x, y, z])
+    return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]], axis=1)
+
+
+def project_spheres(
+    camera: tuple[float, float, float, float],
+    centres: npt.NDArray[np.float64],
+    radius: float,
+    colours: Sequence[Colour],
+) -> list[Projection]:
+    """Spheres (world centres N x 3, common radius [m]) that image wholly inside the frame
+    without touching its border and large enough to pass the contour test."""
+    if len(centres) == 0:
+        return []
+    pc = to_camera(camera, centres)
+    dist = np.linalg.norm(pc, axis=1)
+    # Cheap cull: in front of the camera, outside the sphere, roughly within the field of view.
+    half = math.atan(W / 2 / F)
+    keep = (pc[:, 0] > radius + 0.02) & (dist > radius * 1.01)
+    bearing = np.abs(np.arctan2(pc[:, 1], pc[:, 0]))
+    keep &= bearing < half + np.arcsin(np.minimum(1.0, radius / np.maximum(dist, 1e-9)))
+    out: list[Projection] = []
+    phi = np.linspace(0.0, 2.0 * math.pi, SILHOUETTE_POINTS, endpoint=False)
+    for i in (int(j) for j in np.flatnonzero(keep)):
+        c, d = pc[i], float(dist[i])
+        # Silhouette: the circle where the tangent cone from the camera touches the sphere.
+        k = 1.0 - (radius / d) ** 2
+        centre, rho = c * k, radius * math.sqrt(k)
+        axis = c / d
+        helper = np.array([0.0, 0.0, 1.0]) if abs(axis[2]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        e1 = np.cross(axis, helper)
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(axis, e1)
+        rim = centre + rho * (np.outer(np.cos(phi), e1) + np.outer(np.sin(phi), e2))
+        if np.any(rim[:, 0] <= 1e-3):
+            continue
+        u = W / 2 - F * rim[:, 1] / rim[:, 0]  # continuous image coordinates, pixel edges at integers
+        v = H / 2 - F * rim[:, 2] / rim[:, 0]
+        if u.min() <= 0.5 or v.min() <= 0.5 or u.max() >= W - 0.5 or v.max() >= H - 0.5:
+            continue  # the rendered blob would touch the border
+        (ucx, vcy), r = cv2.minEnclosingCircle(np.stack([u, v], axis=1).astype(np.float32))
+        if 2.0 * r < MIN_RENDER_DIAMETER:
+            continue
+        out.append(Projection(i, colours[i], d, ucx - 0.5, vcy - 0.5, max(0.0, r - CONTOUR_INSET)))
+    return out
+
+
+def resolve_overlaps(projections: Sequence[Projection]) -> list[Detection]:
+    """Drop what the render pipeline could not see cleanly: an item whose disc overlaps a nearer
+    item's is partly hidden (its contour is no longer a circle), and two overlapping discs of
+    one colour merge into one non-convex blob, so both go. Output in colour order like
+    `detect_items`, nearest first within a colour."""
+    ordered = sorted(projections, key=lambda p: p.depth)
+    dropped: set[int] = set()
+    for j, far in enumerate(ordered):
+        for near in ordered[:j]:
+            if math.hypot(far.cx - near.cx, far.cy - near.cy) < far.r + near.r + 1.0:
+                dropped.add(j)
+                if near.colour == far.colour:
+                    dropped.add(ordered.index(near))
+    kept = [p for j, p in enumerate(ordered) if j not in dropped]
+    rank = {Colour.RED: 0, Colour.GREEN: 1, Colour.BLUE: 2}
+    kept.sort(key=lambda p: (rank[p.colour], p.depth))
+    return [p.detection() for p in kept]

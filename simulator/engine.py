@@ -1,0 +1,221 @@
+"""The simulation core without the bus: robots driven by clamped body twists through the
+pybullet arena, never passing through walls, obstacles or each other; wheel odometry; the item
+rules; and the sensors (lidar, camera detections). The service module only adds pacing and
+messages, so tests and benchmarks can drive this directly.
+
+Motion is a kinematic unicycle step per fixed `dt`. A step that would make a robot's body
+penetrate anything is replaced by the best of: sliding along the contact (the component into
+the obstacle removed), turning on the spot, or staying put. Robots move in id order, each
+against the others' already-updated poses, so a run is deterministic.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+from bus_schema import world
+from simulator import detection
+from simulator.arena import Arena
+from simulator.items import ItemEvent, ItemRules
+from simulator.kinematics import Pose, WheelOdometry, clamp_command, integrate, relative
+
+log = logging.getLogger("auro.simulator.engine")
+
+CMD_TIMEOUT = 0.5  # [sim s] without a command before a robot is stopped
+CONTACT_REACH = 0.02  # [m] how far contact queries look during a step
+CLEARANCE_REACH = 4.0  # [m] how far min_clearance looks
+TOUCH = 1e-3  # [m] a body this close to something is "in collision"
+
+
+@dataclass
+class RobotState:
+    robot_id: str
+    index: int
+    start: Pose
+    pose: Pose
+    odom: WheelOdometry
+    command: tuple[float, float] = (0.0, 0.0)  # clamped (linear [m/s], angular [rad/s])
+    last_command: float = -math.inf  # sim time of the newest command [s]
+    timed_out: bool = True
+    twist: tuple[float, float] = (0.0, 0.0)  # achieved body twist of the last step
+    blocked: bool = False  # the last step's commanded motion was cut short
+    distance: float = math.inf  # body distance to the nearest thing within CONTACT_REACH [m]
+    odom_pose: Pose = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    robots: int = 1
+    seed: int = 0
+    with_obstacles: bool = True
+    dt: float = 0.01  # physics step [sim s]
+    odom_noise: float = 0.0
+    camera: str = "fast"  # "fast" or "render"
+
+
+@dataclass
+class Simulation:
+    config: SimConfig
+    steps: int = 0
+    estop: bool = False
+    events: list[ItemEvent] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        cfg = self.config
+        self.robot_ids = world.robot_ids(cfg.robots)
+        self.arena = Arena(cfg.robots, cfg.with_obstacles)
+        self.robots: list[RobotState] = []
+        for index, rid in enumerate(self.robot_ids):
+            start = world.start_pose(rid, cfg.robots)
+            odom = WheelOdometry(start, cfg.odom_noise, seed=cfg.seed * 1000 + index + 1)
+            self.robots.append(RobotState(rid, index, start, start, odom))
+            self.arena.place_robot(index, *start)
+        for robot in self.robots:
+            robot.distance = self.arena.contact(robot.index, CONTACT_REACH)[0]
+        self.rules = ItemRules(cfg.seed, self.robot_ids)
+        for item in self.rules.items:
+            self.arena.add_item(item.item_id, item.colour.value)
+        self._sync_items()
+        self._item_period = round(world.ITEM_RULE_PERIOD / cfg.dt)
+
+    @property
+    def time(self) -> float:
+        """Sim time [s] after the last step."""
+        return round(self.steps * self.config.dt, 9)
+
+    def close(self) -> None:
+        self.arena.close()
+
+    def robot(self, robot_id: str) -> RobotState:
+        return self.robots[self.robot_ids.index(robot_id)]
+
+    # --- commands -------------------------------------------------------------------------
+
+    def command(self, robot_id: str, linear: float, angular: float) -> None:
+        """A cmd_vel arrived now (sim time `self.time`)."""
+        robot = self.robot(robot_id)
+        robot.command = clamp_command(linear, angular)
+        robot.last_command = self.time
+        if robot.timed_out:
+            robot.timed_out = False
+
+    # --- stepping -------------------------------------------------------------------------
+
+    def step(self) -> list[ItemEvent]:
+        """Advance one dt; returns the item events of a rule check due at the new time."""
+        dt = self.config.dt
+        now = self.time
+        for robot in self.robots:
+            linear, angular = robot.command
+            if now - robot.last_command > CMD_TIMEOUT + 1e-9:
+                if not robot.timed_out:
+                    robot.timed_out = True
+                    log.warning("%s: no cmd_vel for %.1f s of sim time, stopping it", robot.robot_id, CMD_TIMEOUT)
+                linear = angular = 0.0
+            if self.estop:
+                linear = angular = 0.0
+            self._move(robot, linear, angular, dt)
+        self.steps += 1
+        events: list[ItemEvent] = []
+        if self.steps % self._item_period == 0:
+            events = self.rules.check(self.time, {r.robot_id: (r.pose[0], r.pose[1]) for r in self.robots})
+            if events:
+                self._sync_items()
+                self.events.extend(events)
+        return events
+
+    def _try(self, robot: RobotState, pose: Pose) -> tuple[bool, float, tuple[float, float, float] | None]:
+        self.arena.place_robot(robot.index, *pose)
+        distance, normal = self.arena.contact(robot.index, CONTACT_REACH)
+        # Never penetrate; a robot already touching may still move as long as it does not dig in.
+        ok = distance >= 0.0 or distance >= robot.distance - 1e-9
+        return ok, distance, normal
+
+    def _move(self, robot: RobotState, linear: float, angular: float, dt: float) -> None:
+        before = robot.pose
+        if linear == 0.0 and angular == 0.0:
+            robot.twist = (0.0, 0.0)
+            robot.blocked = False
+            return
+        target = integrate(before, linear, angular, dt)
+        ok, distance, normal = self._try(robot, target)
+        chosen: Pose | None = target if ok else None
+        if chosen is None:
+            candidates: list[Pose] = []
+            if normal is not None:
+                dx, dy = target[0] - before[0], target[1] - before[1]
+                norm = math.hypot(normal[0], normal[1])
+                if norm > 1e-9:
+                    nx, ny = normal[0] / norm, normal[1] / norm
+                    into = dx * nx + dy * ny
+                    if into < 0.0:
+                        candidates.append((before[0] + dx - into * nx, before[1] + dy - into * ny, target[2]))
+            if angular != 0.0:
+                candidates.append((before[0], before[1], target[2]))
+            for candidate in candidates:
+                ok, distance, _ = self._try(robot, candidate)
+                if ok:
+                    chosen = candidate
+                    break
+        if chosen is None:
+            self.arena.place_robot(robot.index, *before)
+            robot.twist = (0.0, 0.0)
+            robot.blocked = True
+            return
+        robot.blocked = chosen is not target
+        robot.distance = distance
+        robot.pose = chosen
+        step = relative(before, chosen)
+        robot.twist = (step[0] / dt, step[2] / dt)
+        robot.odom_pose = robot.odom.update(before, chosen)
+
+    def _sync_items(self) -> None:
+        for item in self.rules.items:
+            self.arena.place_item(item.item_id, item.x, item.y, visible=item.held_by is None)
+
+    # --- sensors and truth ----------------------------------------------------------------
+
+    def scan(self, robot_id: str) -> list[float | None]:
+        return self.arena.lidar(self.robot(robot_id).pose)
+
+    def clearance(self, robot_id: str) -> float:
+        """Body distance [m] to the nearest wall, obstacle or robot (capped at CLEARANCE_REACH)."""
+        robot = self.robot(robot_id)
+        distance = self.arena.contact(robot.index, CLEARANCE_REACH)[0]
+        return min(distance, CLEARANCE_REACH)
+
+    def in_collision(self, robot_id: str, clearance: float) -> bool:
+        return self.robot(robot_id).blocked or clearance <= TOUCH
+
+    def detect(self, robot_id: str) -> list[detection.Detection]:
+        """Camera detections of `robot_id` in the configured mode."""
+        pose = self.robot(robot_id).pose
+        if self.config.camera == "render":
+            return detection.detect_items(self.arena.render(pose))
+        return self.detect_fast(robot_id)
+
+    def detect_fast(self, robot_id: str) -> list[detection.Detection]:
+        """Analytic projection of the visible item spheres, with occlusion by ray tests."""
+        cam = self.arena.camera_pose(self.robot(robot_id).pose)
+        free = self.rules.free_items()
+        if not free:
+            return []
+        centres = np.array([(i.x, i.y, world.ITEM_Z) for i in free], dtype=np.float64)
+        colours = [i.colour for i in free]
+        candidates = detection.project_spheres(cam, centres, world.ITEM_DIAMETER / 2, colours)
+        if not candidates:
+            return []
+        origin = np.array(cam[:3], dtype=np.float64)
+        ends = np.array([centres[c.index] for c in candidates])
+        starts = np.repeat(origin[None, :], len(candidates), axis=0)
+        fractions = self.arena.ray_fractions(starts, ends)
+        visible = [c for c, f in zip(candidates, fractions, strict=True) if f >= 1.0 - 1e-6]
+        return detection.resolve_overlaps(visible)
+
+    def render(self, robot_id: str) -> npt.NDArray[np.uint8]:
+        return self.arena.render(self.robot(robot_id).pose)

@@ -1,0 +1,120 @@
+"""Pacing rules of the sim clock (DESIGN section 3), pure and wall-clock agnostic.
+
+`PaceGate` decides whether sim time may advance to a target stamp given the live paced
+participants and the sim time each one last said it awaits: never past `min(awaiting) + lag`,
+except that a participant that blocks the clock for more than `stall_timeout` wall seconds is
+skipped until it acknowledges again. `WallPacer` holds sim time to a target real-time factor.
+Both take the wall time as an argument so tests can drive them without sleeping.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+
+_EPS = 1e-9
+
+
+@dataclass(frozen=True)
+class GateDecision:
+    """The answer for one target stamp."""
+
+    allowed: bool
+    blockers: tuple[str, ...] = ()  # participants holding the clock back
+    skipped: tuple[str, ...] = ()  # participants newly skipped for stalling
+    resumed: tuple[str, ...] = ()  # skipped participants that acknowledged again
+    limit: float = math.inf  # the largest stamp the non-skipped participants allow [s]
+
+
+@dataclass
+class PaceGate:
+    """Bounded-lag lock step against every live paced participant.
+
+    lag: how far sim time may run past a participant's `awaiting` [sim s]
+    stall_timeout: how long one participant may hold the clock before it is skipped [wall s]
+    """
+
+    lag: float = 0.05
+    stall_timeout: float = 2.0
+    _last_ack: dict[str, float | None] = field(default_factory=dict)
+    _blocked_since: dict[str, float] = field(default_factory=dict)
+    _skipped: dict[str, float | None] = field(default_factory=dict)  # name -> the ack it stalled on
+
+    @property
+    def skipped(self) -> frozenset[str]:
+        return frozenset(self._skipped)
+
+    def decide(self, target: float, live: Iterable[str], acks: Mapping[str, float], wall: float) -> GateDecision:
+        """May the clock advance to `target` [sim s]? `acks` maps participant -> awaiting [sim s]."""
+        live_set = set(live)
+        for gone in [n for n in self._last_ack if n not in live_set]:
+            self._last_ack.pop(gone, None)
+            self._blocked_since.pop(gone, None)
+            self._skipped.pop(gone, None)
+        blockers: list[str] = []
+        skipped: list[str] = []
+        resumed: list[str] = []
+        limit = math.inf
+        for name in sorted(live_set):
+            ack = acks.get(name)
+            if name not in self._last_ack or self._last_ack[name] != ack:
+                # Any new acknowledgement is progress: restart its stall timer.
+                self._last_ack[name] = ack
+                self._blocked_since.pop(name, None)
+            if name in self._skipped:
+                if self._skipped[name] == ack:
+                    continue
+                del self._skipped[name]
+                resumed.append(name)
+            awaiting = ack if ack is not None else 0.0
+            limit = min(limit, awaiting + self.lag)
+            if target <= awaiting + self.lag + _EPS:
+                self._blocked_since.pop(name, None)
+                continue
+            since = self._blocked_since.setdefault(name, wall)
+            if wall - since > self.stall_timeout:
+                self._skipped[name] = ack
+                self._blocked_since.pop(name, None)
+                skipped.append(name)
+                continue
+            blockers.append(name)
+        return GateDecision(not blockers, tuple(blockers), tuple(skipped), tuple(resumed), limit)
+
+    def next_deadline(self, wall: float) -> float | None:
+        """The wall time at which the earliest current blocker would be skipped, if any."""
+        if not self._blocked_since:
+            return None
+        return min(self._blocked_since.values()) + self.stall_timeout
+
+
+@dataclass
+class WallPacer:
+    """Holds sim time to `speed` x wall time; `speed=None` runs as fast as possible.
+
+    When the simulation falls more than `max_behind` wall seconds behind its schedule (a slow
+    participant held it), the schedule is re-anchored instead of bursting to catch up.
+    """
+
+    speed: float | None
+    max_behind: float = 0.25
+    _anchor: tuple[float, float] | None = None  # (sim time [s], wall time [s])
+
+    def delay(self, sim_time: float, wall: float) -> float:
+        """Wall seconds to wait before publishing `sim_time`."""
+        if self.speed is None:
+            return 0.0
+        if self._anchor is None:
+            self._anchor = (sim_time, wall)
+            return 0.0
+        sim0, wall0 = self._anchor
+        due = wall0 + (sim_time - sim0) / self.speed
+        if wall - due > self.max_behind:
+            self._anchor = (sim_time, wall)
+            return 0.0
+        return max(0.0, due - wall)
+
+
+def participant_name(key: str) -> str:
+    """`pace/controller-robot1` or `alive/pace/controller-robot1` -> `controller-robot1`."""
+    return key.rsplit("/", 1)[-1]

@@ -1,0 +1,442 @@
+"""`python -m simulator`: the pybullet world on the bus (Gazebo plus the original item manager
+and sensors). It owns sim time: it steps at a fixed dt, publishes the clock every step, and
+never runs past what the live paced participants allow (see simulator.pacing). It exits 0 once
+sim time reaches --duration, after publishing the final item log, holders and truth.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import base64
+import contextlib
+import logging
+import math
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import cv2
+
+from bus_schema import keys, world
+from bus_schema.bus import Bus, Envelope
+from bus_schema.messages import (
+    CameraFrame,
+    Clock,
+    EStop,
+    Item,
+    ItemHolder,
+    ItemHolders,
+    ItemList,
+    ItemLog,
+    ItemTruth,
+    LaserScan,
+    MissionInfo,
+    Odometry,
+    PaceAck,
+    RobotTruth,
+    SimTruth,
+    Twist,
+)
+from bus_schema.runtime import run, setup_logging
+from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_from_args
+from simulator.detection import detect_items
+from simulator.engine import SimConfig, Simulation
+from simulator.items import COLOUR_ORDER
+from simulator.pacing import PaceGate, WallPacer, participant_name
+
+PROCESS = "simulator"
+log = logging.getLogger("auro.simulator")
+
+ODOM_RATE = 50.0  # [Hz]
+TRUTH_RATE = 10.0  # [Hz]
+MISSION_PERIOD = 1.0  # [sim s]
+WAIT_POLL = 0.02  # [wall s] re-check period while the pace gate holds the clock
+
+
+@dataclass(frozen=True)
+class Settings:
+    robots: int
+    seed: int
+    duration: float  # [sim s]
+    speed: float | None  # target real-time factor; None = as fast as possible
+    camera: str
+    camera_rate: float  # [Hz]
+    odom_noise: float
+    obstacles: bool
+    lag: float  # [sim s]
+    stall_timeout: float  # [wall s]
+    publish_frames: bool
+    await_participants: int
+    await_timeout: float  # [wall s]
+    dt: float = 0.01  # [sim s]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m simulator", description=__doc__)
+    parser.add_argument("--robots", type=int, default=1, help="fleet size, 1..3")
+    parser.add_argument("--seed", type=int, default=0, help="item layout seed")
+    parser.add_argument("--duration", type=float, default=300.0, help="mission length [sim s]")
+    parser.add_argument("--speed", default="1", help="target real-time factor X > 0, or 'max'")
+    parser.add_argument("--camera", choices=("fast", "render"), default="fast", help="analytic or rendered detections")
+    parser.add_argument("--camera-rate", type=float, default=10.0, help="detections per sim second [Hz]")
+    parser.add_argument("--odom-noise", type=float, default=0.0, help="odometry drift; 0 = exact encoders")
+    parser.add_argument("--no-obstacles", action="store_true", help="remove the four obstacles")
+    parser.add_argument("--lag", type=float, default=0.05, help="how far sim time may run past a paced participant [s]")
+    parser.add_argument("--stall-timeout", type=float, default=2.0, help="skip a participant blocked this long [wall s]")
+    parser.add_argument("--publish-frames", action="store_true", help="render mode: publish JPEG camera frames")
+    parser.add_argument(
+        "--await-participants", type=int, default=0, help="hold sim time at 0 until this many paced participants are live"
+    )
+    parser.add_argument("--await-timeout", type=float, default=30.0, help="give up waiting for them after [wall s]")
+    add_zenoh_args(parser)
+    return parser
+
+
+def parse_settings(parser: argparse.ArgumentParser, args: argparse.Namespace) -> Settings:
+    def finite(name: str, value: float) -> None:
+        if not math.isfinite(value):
+            parser.error(f"{name} must be a finite number, got {value}")
+
+    if not 1 <= args.robots <= world.MAX_ROBOTS:
+        parser.error(f"--robots must be 1..{world.MAX_ROBOTS}, got {args.robots}")
+    for name, value in (
+        ("--duration", args.duration),
+        ("--camera-rate", args.camera_rate),
+        ("--odom-noise", args.odom_noise),
+        ("--lag", args.lag),
+        ("--stall-timeout", args.stall_timeout),
+        ("--await-timeout", args.await_timeout),
+    ):
+        finite(name, value)
+    if args.duration <= 0:
+        parser.error(f"--duration must be > 0 sim seconds, got {args.duration}")
+    if args.duration > 86400:
+        parser.error(f"--duration must be at most 86400 sim seconds, got {args.duration}")
+    speed: float | None
+    if args.speed == "max":
+        speed = None
+    else:
+        try:
+            speed = float(args.speed)
+        except ValueError:
+            parser.error(f"--speed must be a number > 0 or 'max', got {args.speed!r}")
+        if not math.isfinite(speed) or speed <= 0:
+            parser.error(f"--speed must be a number > 0 or 'max', got {args.speed!r}")
+    if not 0 < args.camera_rate <= 100:
+        parser.error(f"--camera-rate must be in (0, 100] Hz, got {args.camera_rate}")
+    if not 0 <= args.odom_noise <= 1:
+        parser.error(f"--odom-noise must be in [0, 1], got {args.odom_noise}")
+    if not 0 <= args.lag <= 10:
+        parser.error(f"--lag must be in [0, 10] sim seconds, got {args.lag}")
+    if args.stall_timeout <= 0:
+        parser.error(f"--stall-timeout must be > 0 wall seconds, got {args.stall_timeout}")
+    if args.publish_frames and args.camera != "render":
+        parser.error("--publish-frames needs --camera render (the fast camera renders no images)")
+    if args.await_participants < 0:
+        parser.error(f"--await-participants must be >= 0, got {args.await_participants}")
+    if args.await_timeout <= 0:
+        parser.error(f"--await-timeout must be > 0 wall seconds, got {args.await_timeout}")
+    return Settings(
+        robots=args.robots,
+        seed=args.seed,
+        duration=args.duration,
+        speed=speed,
+        camera=args.camera,
+        camera_rate=args.camera_rate,
+        odom_noise=args.odom_noise,
+        obstacles=not args.no_obstacles,
+        lag=args.lag,
+        stall_timeout=args.stall_timeout,
+        publish_frames=args.publish_frames,
+        await_participants=args.await_participants,
+        await_timeout=args.await_timeout,
+    )
+
+
+class Publisher:
+    """Turns simulation state into bus messages."""
+
+    def __init__(self, bus: Bus, sim: Simulation, settings: Settings) -> None:
+        self.bus = bus
+        self.sim = sim
+        self.settings = settings
+        self._odom_keys = {r: keys.odom(r) for r in sim.robot_ids}
+        self._scan_keys = {r: keys.scan(r) for r in sim.robot_ids}
+        self._item_keys = {r: keys.items(r) for r in sim.robot_ids}
+        self._camera_keys = {r: keys.camera(r) for r in sim.robot_ids}
+        self._speed = settings.speed or 0.0
+
+    def clock(self) -> None:
+        # Every step: skip validation, the stamp is ours and finite by construction.
+        self.bus.publish(keys.CLOCK, Clock.model_construct(stamp=self.sim.time, speed=self._speed))
+
+    def mission(self) -> None:
+        s = self.settings
+        self.bus.publish(
+            keys.SIM_MISSION,
+            MissionInfo(
+                stamp=self.sim.time, robots=s.robots, seed=s.seed, duration=s.duration, obstacles=s.obstacles, camera=s.camera
+            ),
+        )
+
+    def odometry(self) -> None:
+        stamp = self.sim.time
+        for robot in self.sim.robots:
+            x, y, yaw = robot.odom_pose
+            v, w = robot.twist
+            self.bus.publish(
+                self._odom_keys[robot.robot_id],
+                Odometry(stamp=stamp, x=x, y=y, yaw=yaw, linear_x=v, angular_z=w),
+            )
+
+    def scans(self) -> None:
+        stamp = self.sim.time
+        rmin, rmax = world.LIDAR_RANGE
+        for rid in self.sim.robot_ids:
+            self.bus.publish(
+                self._scan_keys[rid],
+                LaserScan(
+                    stamp=stamp,
+                    angle_min=0.0,
+                    angle_increment=2.0 * math.pi / world.LIDAR_SAMPLES,
+                    range_min=rmin,
+                    range_max=rmax,
+                    ranges=self.sim.scan(rid),
+                ),
+            )
+
+    def detections(self) -> None:
+        stamp = self.sim.time
+        for rid in self.sim.robot_ids:
+            if self.settings.camera == "render":
+                image = self.sim.render(rid)
+                found = detect_items(image)
+                if self.settings.publish_frames:
+                    ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 80])
+                    if ok:
+                        self.bus.publish(
+                            self._camera_keys[rid],
+                            CameraFrame(
+                                stamp=stamp,
+                                width=world.CAMERA_WIDTH,
+                                height=world.CAMERA_HEIGHT,
+                                jpeg_base64=base64.b64encode(jpeg.tobytes()).decode("ascii"),
+                            ),
+                        )
+            else:
+                found = self.sim.detect_fast(rid)
+            items = [Item(x=d.x, y=d.y, diameter=d.diameter, colour=d.colour, value=d.value) for d in found]
+            self.bus.publish(self._item_keys[rid], ItemList(stamp=stamp, items=items))
+
+    def item_state(self) -> None:
+        stamp = self.sim.time
+        rules = self.sim.rules
+        holders = []
+        for rid in self.sim.robot_ids:
+            held = rules.held[rid]
+            if held is None:
+                holders.append(ItemHolder(robot_id=rid, holding_item=False))
+            else:
+                item = rules.items[held]
+                holders.append(ItemHolder(robot_id=rid, holding_item=True, item_colour=item.colour, item_value=item.value))
+        self.bus.publish(keys.ITEM_HOLDERS, ItemHolders(stamp=stamp, data=holders))
+        t = rules.tally
+        r, g, b = COLOUR_ORDER
+        self.bus.publish(
+            keys.ITEM_LOG,
+            ItemLog(
+                stamp=stamp,
+                red_count=t.counts[r],
+                green_count=t.counts[g],
+                blue_count=t.counts[b],
+                total_count=t.total_count,
+                red_value=t.values[r],
+                green_value=t.values[g],
+                blue_value=t.values[b],
+                total_value=t.total_value,
+            ),
+        )
+
+    def truth(self) -> None:
+        sim = self.sim
+        robots = []
+        for robot in sim.robots:
+            clearance = sim.clearance(robot.robot_id)
+            x, y, yaw = robot.pose
+            robots.append(
+                RobotTruth(
+                    robot_id=robot.robot_id,
+                    x=x,
+                    y=y,
+                    yaw=yaw,
+                    holding=sim.rules.held[robot.robot_id],
+                    in_collision=sim.in_collision(robot.robot_id, clearance),
+                    min_clearance=clearance,
+                )
+            )
+        items = [
+            ItemTruth(item_id=i.item_id, colour=i.colour, value=i.value, x=i.x, y=i.y, cluster=i.cluster, held_by=i.held_by)
+            for i in sim.rules.items
+        ]
+        self.bus.publish(keys.SIM_TRUTH, SimTruth(stamp=sim.time, robots=robots, items=items, score=sim.rules.score))
+
+
+class Every:
+    """Fires at a fixed sim-time period, on the first step at or after each due time."""
+
+    def __init__(self, period: float) -> None:
+        self.period = period
+        self.due = 0.0
+
+    def __call__(self, now: float) -> bool:
+        if now + 1e-9 < self.due:
+            return False
+        self.due += self.period
+        if self.due <= now:
+            self.due = now + self.period
+        return True
+
+
+async def run_simulator(bus: Bus, settings: Settings, stop: asyncio.Event) -> None:
+    sim = Simulation(
+        SimConfig(
+            robots=settings.robots,
+            seed=settings.seed,
+            with_obstacles=settings.obstacles,
+            dt=settings.dt,
+            odom_noise=settings.odom_noise,
+            camera=settings.camera,
+        )
+    )
+    try:
+        await _loop(bus, sim, settings, stop)
+    finally:
+        sim.close()
+
+
+async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Event) -> None:
+    out = Publisher(bus, sim, settings)
+    wake = asyncio.Event()
+
+    def command_handler(robot_id: str) -> Callable[[Envelope[Twist]], None]:
+        def handle(env: Envelope[Twist]) -> None:
+            sim.command(robot_id, env.msg.linear_x, env.msg.angular_z)
+
+        return handle
+
+    for rid in sim.robot_ids:
+        bus.latest(keys.cmd_vel(rid), Twist).on_update.append(command_handler(rid))
+
+    estop = bus.latest(keys.ESTOP, EStop)
+
+    def on_estop(env: Envelope[EStop]) -> None:
+        if env.msg.engaged != sim.estop:
+            log.warning("e-stop %s by %r", "ENGAGED" if env.msg.engaged else "released", env.msg.source)
+        sim.estop = env.msg.engaged
+
+    estop.on_update.append(on_estop)
+    pace_alive = bus.alive(keys.ALL_PACE_ALIVE)
+    pace_acks = bus.latest(keys.ALL_PACE, PaceAck)
+    pace_acks.on_update.append(lambda _env: wake.set())
+    pace_alive.listeners.append(lambda _key, _alive: wake.set())
+    gate = PaceGate(lag=settings.lag, stall_timeout=settings.stall_timeout)
+    pacer = WallPacer(settings.speed)
+
+    odom_due, scan_due = Every(1.0 / ODOM_RATE), Every(1.0 / world.LIDAR_RATE)
+    truth_due, camera_due, mission_due = Every(1.0 / TRUTH_RATE), Every(1.0 / settings.camera_rate), Every(MISSION_PERIOD)
+
+    def publish_due() -> None:
+        now = sim.time
+        if odom_due(now):
+            out.odometry()
+        if scan_due(now):
+            out.scans()
+        if camera_due(now):
+            out.detections()
+        if truth_due(now):
+            out.truth()
+        if mission_due(now):
+            out.mission()
+
+    log.info(
+        "simulator up: %d robot(s), seed %d, %s s, speed %s, camera %s, obstacles %s",
+        settings.robots, settings.seed, settings.duration, settings.speed or "max", settings.camera, settings.obstacles,
+    )  # fmt: skip
+    await asyncio.sleep(0.3)  # let subscribers' declarations reach us before the first samples
+    if settings.await_participants:
+        try:
+            await pace_alive.wait_for(lambda t: len(t) >= settings.await_participants, settings.await_timeout)
+        except TimeoutError:
+            log.warning(
+                "only %d of %d paced participants after %.0f s; starting anyway",
+                len(pace_alive.tokens), settings.await_participants, settings.await_timeout,
+            )  # fmt: skip
+    out.clock()
+    out.item_state()
+    publish_due()
+
+    end_step = round(settings.duration / settings.dt)
+    wall_start = time.monotonic()
+    blocked_logged = 0.0
+    while sim.steps < end_step and not stop.is_set():
+        target = round((sim.steps + 1) * settings.dt, 9)
+        now_wall = time.monotonic()
+        live = [participant_name(k) for k in pace_alive.tokens]
+        acks = {participant_name(k): env.msg.awaiting for k, env in pace_acks.by_key().items()}
+        decision = gate.decide(target, live, acks, now_wall)
+        for name in decision.skipped:
+            log.warning("paced participant %s stalled for %.1f s at sim %.2f s; skipping it until it acks", name,
+                        settings.stall_timeout, sim.time)  # fmt: skip
+        for name in decision.resumed:
+            log.info("paced participant %s acknowledged again; pacing on it", name)
+        if not decision.allowed:
+            if now_wall - blocked_logged > 5.0:
+                blocked_logged = now_wall
+                log.debug("clock held at %.2f s by %s", sim.time, ", ".join(decision.blockers))
+            wake.clear()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(wake.wait(), WAIT_POLL)
+            continue
+        delay = pacer.delay(target, now_wall)
+        if delay > 0:
+            await asyncio.sleep(delay)
+        sim.step()
+        out.clock()
+        if sim.steps % sim._item_period == 0:
+            out.item_state()
+        publish_due()
+        await asyncio.sleep(0)  # hand the loop to incoming commands and acks
+    wall = time.monotonic() - wall_start
+    if stop.is_set():
+        log.info("stopped at sim %.2f s", sim.time)
+        return
+    out.item_state()
+    out.truth()
+    out.mission()
+    log.info(
+        "mission over at sim %.2f s after %.1f s wall (x%.1f), score %d",
+        sim.time, wall, sim.time / wall if wall > 0 else math.inf, sim.rules.score,
+    )  # fmt: skip
+    await asyncio.sleep(0.3)  # let the final samples leave before the session closes
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    settings = parse_settings(parser, args)
+    try:
+        zsettings: ZenohSettings = settings_from_args(args)
+    except ValueError as exc:
+        parser.error(str(exc))
+    setup_logging(PROCESS)
+
+    async def _main(bus: Bus, stop: asyncio.Event) -> None:
+        await run_simulator(bus, settings, stop)
+
+    return run(zsettings, PROCESS, _main)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
