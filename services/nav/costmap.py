@@ -1,0 +1,173 @@
+"""A Nav2-style 2-D costmap: static layer from the map, obstacle layer from the lidar with
+ray-traced clearing, and exponential inflation.
+
+Costs follow Nav2's convention: 254 lethal, 253 inscribed (the robot's centre there would put
+its planning circle into an obstacle), 252 * exp(-k * (d - r)) decaying out to the inflation
+radius, 0 beyond. Distances come from scipy's Euclidean distance transform; `clearance` is the
+distance [m] from a cell centre to the nearest lethal cell's boundary (centre distance minus half
+a cell), so it is comparable with true geometric clearance within about a quarter cell.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+from scipy import ndimage
+
+from bus_schema.world import FREE, OccupancyGrid
+
+LETHAL = 254
+INSCRIBED = 253
+MAX_NON_LETHAL = 252
+
+F64 = npt.NDArray[np.float64]
+B = npt.NDArray[np.bool_]
+
+
+@dataclass(frozen=True)
+class CostmapParams:
+    """Nav2 TurtleBot3 defaults where Nav2 has them."""
+
+    robot_radius: float = 0.22  # [m]
+    planning_margin: float = 0.0  # [m] added to the radius for the inscribed zone (grid clearance already errs low by ~1/2 cell)
+    inflation_radius: float = 0.55  # [m]
+    cost_scaling_factor: float = 3.0  # [1/m]
+    obstacle_max_range: float = 2.5  # marking range [m]
+    raytrace_max_range: float = 3.0  # clearing range [m]
+    static_margin: float = 0.10  # scan hits this close to the static map are the map itself [m]
+    self_radius: float = 0.20  # returns closer to the lidar are the robot's own body [m]
+
+    @property
+    def inscribed_radius(self) -> float:
+        return self.robot_radius + self.planning_margin
+
+
+class Costmap:
+    """Layered costmap over an occupancy grid (unknown cells count as lethal)."""
+
+    def __init__(self, grid: OccupancyGrid, params: CostmapParams | None = None) -> None:
+        self.grid = grid
+        self.params = params or CostmapParams()
+        self.resolution = grid.resolution
+        self.origin = grid.origin
+        self.height, self.width = int(grid.data.shape[0]), int(grid.data.shape[1])
+        self.static_lethal: B = np.asarray(grid.data != FREE)
+        self.obstacles: B = np.zeros_like(self.static_lethal)
+        self._static_clearance = self._clearance_of(self.static_lethal)
+        self.version = 0  # bumped whenever the costs change
+        self.lethal: B = self.static_lethal
+        self.clearance: F64 = self._static_clearance
+        self.cost: npt.NDArray[np.uint8] = np.zeros(self.static_lethal.shape, dtype=np.uint8)
+        self._recompute()
+
+    # --- coordinates -------------------------------------------------------------------------
+
+    def cells_of(self, xy: F64) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]]:
+        """(rows, cols) of map points xy [m] (shape (n, 2)); may lie outside the grid."""
+        cols = np.floor((xy[..., 0] - self.origin[0]) / self.resolution).astype(np.intp)
+        rows = np.floor((xy[..., 1] - self.origin[1]) / self.resolution).astype(np.intp)
+        return rows, cols
+
+    def cell_of(self, x: float, y: float) -> tuple[int, int]:
+        return (math.floor((y - self.origin[1]) / self.resolution), math.floor((x - self.origin[0]) / self.resolution))
+
+    def centre_of(self, row: int, col: int) -> tuple[float, float]:
+        return (self.origin[0] + (col + 0.5) * self.resolution, self.origin[1] + (row + 0.5) * self.resolution)
+
+    def inside(self, row: int, col: int) -> bool:
+        return 0 <= row < self.height and 0 <= col < self.width
+
+    def in_bounds(self, x: float, y: float) -> bool:
+        return self.inside(*self.cell_of(x, y))
+
+    # --- queries -------------------------------------------------------------------------------
+
+    def cost_at(self, x: float, y: float) -> int:
+        """Cost of the cell holding (x, y); lethal outside the grid."""
+        row, col = self.cell_of(x, y)
+        return int(self.cost[row, col]) if self.inside(row, col) else LETHAL
+
+    def clearance_at(self, xy: F64) -> F64:
+        """Bilinearly interpolated clearance [m] at map points xy (shape (..., 2)); negative off-grid."""
+        fx = (xy[..., 0] - self.origin[0]) / self.resolution - 0.5
+        fy = (xy[..., 1] - self.origin[1]) / self.resolution - 0.5
+        c0 = np.floor(fx).astype(np.intp)
+        r0 = np.floor(fy).astype(np.intp)
+        tx, ty = fx - c0, fy - r0
+        off = (c0 < 0) | (r0 < 0) | (c0 >= self.width - 1) | (r0 >= self.height - 1)
+        c0c = np.clip(c0, 0, self.width - 2)
+        r0c = np.clip(r0, 0, self.height - 2)
+        g = self.clearance
+        v = (
+            g[r0c, c0c] * (1 - tx) * (1 - ty)
+            + g[r0c, c0c + 1] * tx * (1 - ty)
+            + g[r0c + 1, c0c] * (1 - tx) * ty
+            + g[r0c + 1, c0c + 1] * tx * ty
+        )
+        return np.where(off, -1.0, v)
+
+    # --- layers ----------------------------------------------------------------------------------
+
+    def update_scan(
+        self, lidar_pose: tuple[float, float, float], angles: F64, ranges: F64, range_min: float, range_max: float
+    ) -> None:
+        """Mark returns and clear along every ray. `ranges` holds NaN where a ray saw nothing.
+
+        lidar_pose: the lidar's map-frame pose (x [m], y [m], yaw [rad]) when the scan was taken.
+        """
+        p = self.params
+        lx, ly, lyaw = lidar_pose
+        valid = np.isfinite(ranges) & (ranges >= max(range_min, p.self_radius))
+        # Clear up to each return (short of its cell) or to the clearing range for open rays.
+        open_reach = min(range_max, p.raytrace_max_range)
+        reach = np.where(valid, ranges - self.resolution, np.where(np.isfinite(ranges), 0.0, open_reach))
+        reach = np.clip(reach, 0.0, p.raytrace_max_range)
+        step = self.resolution * 0.5
+        n_steps = int(p.raytrace_max_range / step) + 1
+        t = np.arange(n_steps, dtype=np.float64) * step
+        mask = t[None, :] <= reach[:, None]
+        ca, sa = np.cos(angles + lyaw), np.sin(angles + lyaw)
+        px = (lx + ca[:, None] * t[None, :])[mask]
+        py = (ly + sa[:, None] * t[None, :])[mask]
+        rows, cols = self.cells_of(np.stack([px, py], axis=-1))
+        ok = (rows >= 0) & (rows < self.height) & (cols >= 0) & (cols < self.width)
+        cleared = self.obstacles.copy()
+        cleared[rows[ok], cols[ok]] = False
+        # Mark returns within the marking range that are not the static map itself.
+        hit = valid & (ranges <= p.obstacle_max_range)
+        hx, hy = lx + ca[hit] * ranges[hit], ly + sa[hit] * ranges[hit]
+        hr, hc = self.cells_of(np.stack([hx, hy], axis=-1))
+        ok = (hr >= 0) & (hr < self.height) & (hc >= 0) & (hc < self.width)
+        hr, hc = hr[ok], hc[ok]
+        keep = self._static_clearance[hr, hc] > p.static_margin
+        cleared[hr[keep], hc[keep]] = True
+        if not np.array_equal(cleared, self.obstacles):
+            self.obstacles = cleared
+            self._recompute()
+
+    def clear_obstacles(self) -> None:
+        """Forget the obstacle layer (Nav2's clear-costmap recovery)."""
+        if self.obstacles.any():
+            self.obstacles = np.zeros_like(self.static_lethal)
+            self._recompute()
+
+    def _clearance_of(self, lethal: B) -> F64:
+        if not lethal.any():
+            return np.full(lethal.shape, 1e3, dtype=np.float64)
+        d = ndimage.distance_transform_edt(~lethal) * self.resolution
+        return np.asarray(np.where(lethal, -self.resolution / 2, d - self.resolution / 2), dtype=np.float64)
+
+    def _recompute(self) -> None:
+        p = self.params
+        self.lethal = self.static_lethal | self.obstacles
+        self.clearance = self._static_clearance if not self.obstacles.any() else self._clearance_of(self.lethal)
+        d = self.clearance
+        decay = MAX_NON_LETHAL * np.exp(-p.cost_scaling_factor * np.maximum(d - p.inscribed_radius, 0.0))
+        cost = np.where(d <= p.inflation_radius, decay, 0.0)
+        cost = np.where(d < p.inscribed_radius, INSCRIBED, cost)
+        cost = np.where(self.lethal, LETHAL, cost)
+        self.cost = cost.astype(np.uint8)
+        self.version += 1
