@@ -25,6 +25,7 @@ ITEM_RGB = {"RED": (1.0, 0.0, 0.0), "GREEN": (0.0, 1.0, 0.0), "BLUE": (0.0, 0.0,
 HIDDEN_Z = -5.0  # held items are parked under the floor [m]
 BODY_Z = (0.0, world.BODY_HEIGHT)  # robot body box vertical extent [m]
 NEAR, FAR = 0.01, 12.0  # camera clip planes [m]
+MAX_RAY_BATCH = 16000  # pybullet refuses batches above 16384 rays
 
 
 def _quat(yaw: float) -> tuple[float, float, float, float]:
@@ -131,8 +132,13 @@ class Arena:
     def ray_fractions(self, starts: FloatArray, ends: FloatArray) -> FloatArray:
         """Hit fraction along each ray from starts[i] to ends[i]; 1.0 where nothing is hit.
         Items have no collision shape, so rays see walls, obstacles and robots only."""
-        hits = pb.rayTestBatch(starts.tolist(), ends.tolist(), physicsClientId=self.client)
-        return np.array([h[2] if h[0] >= 0 else 1.0 for h in hits], dtype=np.float64)
+        out = np.ones(len(starts), dtype=np.float64)
+        for lo in range(0, len(starts), MAX_RAY_BATCH):
+            hits = pb.rayTestBatch(
+                starts[lo : lo + MAX_RAY_BATCH].tolist(), ends[lo : lo + MAX_RAY_BATCH].tolist(), physicsClientId=self.client
+            )
+            out[lo : lo + len(hits)] = [h[2] if h[0] >= 0 else 1.0 for h in hits]
+        return out
 
     def lidar(self, pose: tuple[float, float, float]) -> list[float | None]:
         """360 ranges [m] from the lidar mount, counter-clockwise from straight ahead; None

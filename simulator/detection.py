@@ -37,11 +37,15 @@ V_RANGE = (20, 255)
 MIN_VERTICES = 9  # "more than 8"
 POLY_EPSILON = 0.01  # of the contour perimeter
 
-# The rasterised contour runs through boundary pixel centres, about half a pixel inside the
-# true silhouette, and a disc smaller than this many pixels across fails the vertex test.
-# Both figures are calibrated against the render pipeline (tests/test_sim_detection.py).
-CONTOUR_INSET = 0.5  # [px]
-MIN_RENDER_DIAMETER = 7.0  # [px]
+# Calibrated against the render pipeline over random placements (tests/test_sim_detection.py):
+# the rasterised contour runs through boundary pixel centres, so its enclosing circle is about
+# 0.6 px smaller than the true silhouette's; pybullet's image puts a continuous image point
+# (u, v) at pixel index (u, v - 1); and discs under about 11.75 px radius come out of the
+# 1 %-perimeter polygon non-convex (pixel steps), so the original pipeline drops them, which
+# limits detection to about 3.4 m.
+CONTOUR_INSET = 0.6  # [px]
+PIXEL_OFFSET = (0.0, -1.0)  # render pixel index minus continuous image coordinate [px]
+MIN_SILHOUETTE_RADIUS = 11.75  # [px]
 SILHOUETTE_POINTS = 32
 
 
@@ -122,9 +126,13 @@ def project_spheres(
     centres: npt.NDArray[np.float64],
     radius: float,
     colours: Sequence[Colour],
+    *,
+    min_radius: float = MIN_SILHOUETTE_RADIUS,
+    clip_border: bool = True,
 ) -> list[Projection]:
     """Spheres (world centres N x 3, common radius [m]) that image wholly inside the frame
-    without touching its border and large enough to pass the contour test."""
+    without touching its border (unless not `clip_border`) and with a silhouette radius of at
+    least `min_radius` [px], so that they pass the contour test."""
     if len(centres) == 0:
         return []
     pc = to_camera(camera, centres)
@@ -149,14 +157,15 @@ def project_spheres(
         rim = centre + rho * (np.outer(np.cos(phi), e1) + np.outer(np.sin(phi), e2))
         if np.any(rim[:, 0] <= 1e-3):
             continue
-        u = W / 2 - F * rim[:, 1] / rim[:, 0]  # continuous image coordinates, pixel edges at integers
-        v = H / 2 - F * rim[:, 2] / rim[:, 0]
-        if u.min() <= 0.5 or v.min() <= 0.5 or u.max() >= W - 0.5 or v.max() >= H - 0.5:
+        # Pinhole projection into render pixel-index coordinates.
+        u = W / 2 - F * rim[:, 1] / rim[:, 0] + PIXEL_OFFSET[0]
+        v = H / 2 - F * rim[:, 2] / rim[:, 0] + PIXEL_OFFSET[1]
+        if clip_border and (u.min() < 0.5 or v.min() < 0.5 or u.max() > W - 1.5 or v.max() > H - 1.5):
             continue  # the rendered blob would touch the border
-        (ucx, vcy), r = cv2.minEnclosingCircle(np.stack([u, v], axis=1).astype(np.float32))
-        if 2.0 * r < MIN_RENDER_DIAMETER:
+        (cx, cy), r = cv2.minEnclosingCircle(np.stack([u, v], axis=1).astype(np.float32))
+        if r < min_radius:
             continue
-        out.append(Projection(i, colours[i], d, ucx - 0.5, vcy - 0.5, max(0.0, r - CONTOUR_INSET)))
+        out.append(Projection(i, colours[i], d, cx, cy, r - CONTOUR_INSET))
     return out
 
 

@@ -29,7 +29,9 @@ log = logging.getLogger("auro.simulator.engine")
 CMD_TIMEOUT = 0.5  # [sim s] without a command before a robot is stopped
 CONTACT_REACH = 0.02  # [m] how far contact queries look during a step
 CLEARANCE_REACH = 4.0  # [m] how far min_clearance looks
-TOUCH = 1e-3  # [m] a body this close to something is "in collision"
+SKIN = 1e-3  # [m] bodies are kept this far apart: Bullet's box-box distance is good to ~0.5 mm
+TOUCH = 2.5e-3  # [m] a body this close to something is "in collision"
+BISECTIONS = 4  # halvings of a blocked step to creep up to the contact
 
 
 @dataclass
@@ -94,6 +96,16 @@ class Simulation:
     def robot(self, robot_id: str) -> RobotState:
         return self.robots[self.robot_ids.index(robot_id)]
 
+    def teleport(self, robot_id: str, pose: Pose) -> None:
+        """Put a robot at a map pose (tests, benchmarks); odometry restarts from there."""
+        robot = self.robot(robot_id)
+        robot.pose = pose
+        self.arena.place_robot(robot.index, *pose)
+        robot.distance = self.arena.contact(robot.index, CONTACT_REACH)[0]
+        robot.odom.start = pose
+        robot.odom.pose = (0.0, 0.0, 0.0)
+        robot.odom_pose = (0.0, 0.0, 0.0)
+
     # --- commands -------------------------------------------------------------------------
 
     def command(self, robot_id: str, linear: float, angular: float) -> None:
@@ -132,8 +144,9 @@ class Simulation:
     def _try(self, robot: RobotState, pose: Pose) -> tuple[bool, float, tuple[float, float, float] | None]:
         self.arena.place_robot(robot.index, *pose)
         distance, normal = self.arena.contact(robot.index, CONTACT_REACH)
-        # Never penetrate; a robot already touching may still move as long as it does not dig in.
-        ok = distance >= 0.0 or distance >= robot.distance - 1e-9
+        # Never come closer than SKIN; a robot already that close may move as long as it does
+        # not close in further.
+        ok = distance >= SKIN or distance >= robot.distance - 1e-9
         return ok, distance, normal
 
     def _move(self, robot: RobotState, linear: float, angular: float, dt: float) -> None:
@@ -153,15 +166,30 @@ class Simulation:
                 if norm > 1e-9:
                     nx, ny = normal[0] / norm, normal[1] / norm
                     into = dx * nx + dy * ny
-                    if into < 0.0:
+                    # Slide only when the motion along the surface is worth having.
+                    if into < 0.0 and math.hypot(dx - into * nx, dy - into * ny) > 0.2 * math.hypot(dx, dy):
                         candidates.append((before[0] + dx - into * nx, before[1] + dy - into * ny, target[2]))
-            if angular != 0.0:
-                candidates.append((before[0], before[1], target[2]))
             for candidate in candidates:
                 ok, distance, _ = self._try(robot, candidate)
                 if ok:
                     chosen = candidate
                     break
+        if chosen is None:
+            # Creep up to the contact: the largest fraction of the step that is still clear.
+            lo, hi = 0.0, 1.0
+            for _ in range(BISECTIONS):
+                mid = (lo + hi) / 2
+                candidate = integrate(before, linear, angular, dt * mid)
+                ok, d, _ = self._try(robot, candidate)
+                if ok:
+                    lo, chosen, distance = mid, candidate, d
+                else:
+                    hi = mid
+        if chosen is None and angular != 0.0:
+            candidate = (before[0], before[1], target[2])
+            ok, distance, _ = self._try(robot, candidate)
+            if ok:
+                chosen = candidate
         if chosen is None:
             self.arena.place_robot(robot.index, *before)
             robot.twist = (0.0, 0.0)
@@ -190,6 +218,7 @@ class Simulation:
         return min(distance, CLEARANCE_REACH)
 
     def in_collision(self, robot_id: str, clearance: float) -> bool:
+        """Touching something: its last step was cut short or its clearance is under TOUCH."""
         return self.robot(robot_id).blocked or clearance <= TOUCH
 
     def detect(self, robot_id: str) -> list[detection.Detection]:

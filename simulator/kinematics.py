@@ -57,9 +57,10 @@ def relative(a: Pose, b: Pose) -> Pose:
 class WheelOdometry:
     """Odom-frame pose from the motion the robot actually made (wheels do not slip here).
 
-    noise: 0 gives exact odometry (odom pose = start⁻¹ ∘ map pose). Above 0 every step's
-    travelled distance and turn are scaled by (1 + noise * N(0, 1)) draws from a seeded
-    generator, with a turn error proportional to distance as well, so the odom frame drifts
+    noise: 0 gives exact odometry (odom pose = start⁻¹ ∘ map pose). Above 0 the encoders get a
+    seeded calibration error drawn once (distance scale 1 + noise * N(0, 1), a yaw bias of
+    noise * N(0, 1) rad per metre, as from a wrong wheel radius and separation) and every
+    step's distance and turn a further (1 + noise * N(0, 1)) jitter, so the odom frame drifts
     the way encoder odometry does.
     """
 
@@ -70,6 +71,8 @@ class WheelOdometry:
     def __post_init__(self) -> None:
         self.pose: Pose = (0.0, 0.0, 0.0)
         self._rng = random.Random(self.seed)
+        self._scale = 1.0 + self.noise * self._rng.gauss(0.0, 1.0)
+        self._yaw_per_metre = self.noise * self._rng.gauss(0.0, 1.0)
 
     def update(self, before: Pose, after: Pose) -> Pose:
         """Account for the step from map pose `before` to `after`; returns the odom pose."""
@@ -81,7 +84,7 @@ class WheelOdometry:
         if distance == 0.0 and step[2] == 0.0:
             return self.pose
         g = self._rng.gauss
-        scale = 1.0 + self.noise * g(0.0, 1.0)
-        turn = step[2] * (1.0 + self.noise * g(0.0, 1.0)) + self.noise * 0.2 * distance * g(0.0, 1.0)
+        scale = self._scale * (1.0 + self.noise * g(0.0, 1.0))
+        turn = step[2] * (1.0 + self.noise * g(0.0, 1.0)) + self._yaw_per_metre * distance
         self.pose = compose(self.pose, (step[0] * scale, step[1] * scale, turn))
         return self.pose

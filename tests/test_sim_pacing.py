@@ -1,0 +1,99 @@
+"""Pacing rules: the bounded-lag gate over paced participants and the wall-clock pacer."""
+
+from __future__ import annotations
+
+import pytest
+
+from simulator.pacing import PaceGate, WallPacer, participant_name
+
+
+class TestPaceGate:
+    def test_no_participants_never_blocks(self) -> None:
+        """With nobody paced the clock runs free."""
+        assert PaceGate().decide(100.0, [], {}, wall=0.0).allowed
+
+    def test_clock_stops_at_awaiting_plus_lag(self) -> None:
+        """A participant awaiting t lets the clock reach t + lag and no further."""
+        gate = PaceGate(lag=0.05)
+        acks = {"a": 1.0}
+        assert gate.decide(1.05, ["a"], acks, wall=0.0).allowed
+        held = gate.decide(1.06, ["a"], acks, wall=0.0)
+        assert not held.allowed
+        assert held.blockers == ("a",)
+        assert held.limit == pytest.approx(1.05)
+
+    def test_slowest_participant_sets_the_limit(self) -> None:
+        """The minimum awaiting over live participants bounds the clock."""
+        gate = PaceGate(lag=0.0)
+        decision = gate.decide(2.0, ["a", "b"], {"a": 5.0, "b": 1.5}, wall=0.0)
+        assert not decision.allowed
+        assert decision.blockers == ("b",)
+        assert gate.decide(1.5, ["a", "b"], {"a": 5.0, "b": 1.5}, wall=0.0).allowed
+
+    def test_acks_of_dead_participants_are_ignored(self) -> None:
+        """Only participants whose liveliness token is present pace the clock."""
+        gate = PaceGate(lag=0.0)
+        assert gate.decide(9.0, ["a"], {"a": 10.0, "gone": 1.0}, wall=0.0).allowed
+
+    def test_live_participant_without_ack_holds_the_clock_near_zero(self) -> None:
+        """A participant that has not acknowledged yet counts as awaiting 0."""
+        gate = PaceGate(lag=0.05)
+        assert gate.decide(0.05, ["a"], {}, wall=0.0).allowed
+        assert not gate.decide(0.06, ["a"], {}, wall=0.0).allowed
+
+    def test_stalled_participant_is_skipped_until_it_acks_again(self) -> None:
+        """Blocking for longer than the stall timeout gets a participant skipped; a new ack
+        brings it back."""
+        gate = PaceGate(lag=0.0, stall_timeout=2.0)
+        acks = {"a": 1.0}
+        assert not gate.decide(1.01, ["a"], acks, wall=10.0).allowed
+        assert not gate.decide(1.01, ["a"], acks, wall=11.9).allowed
+        skipped = gate.decide(1.01, ["a"], acks, wall=12.1)
+        assert skipped.allowed and skipped.skipped == ("a",)
+        assert gate.decide(50.0, ["a"], acks, wall=12.2).allowed  # still skipped
+        resumed = gate.decide(50.0, ["a"], {"a": 3.0}, wall=12.3)
+        assert resumed.resumed == ("a",)
+        assert not resumed.allowed
+
+    def test_progressing_participant_is_never_skipped(self) -> None:
+        """Each new ack restarts the stall timer, even when it is still behind."""
+        gate = PaceGate(lag=0.0, stall_timeout=1.0)
+        for k in range(10):
+            decision = gate.decide(100.0, ["a"], {"a": float(k)}, wall=0.9 * k)
+            assert not decision.allowed
+            assert not decision.skipped
+
+    def test_stall_deadline_is_reported(self) -> None:
+        """The gate tells when the current blocker would be skipped."""
+        gate = PaceGate(lag=0.0, stall_timeout=2.0)
+        assert gate.next_deadline(0.0) is None
+        gate.decide(5.0, ["a"], {"a": 1.0}, wall=3.0)
+        assert gate.next_deadline(3.0) == pytest.approx(5.0)
+
+
+class TestWallPacer:
+    def test_max_speed_never_waits(self) -> None:
+        """speed None runs as fast as possible."""
+        pacer = WallPacer(None)
+        assert pacer.delay(0.0, 0.0) == 0.0
+        assert pacer.delay(100.0, 0.0) == 0.0
+
+    def test_holds_the_real_time_factor(self) -> None:
+        """At speed 2, one sim second is due half a wall second after the anchor."""
+        pacer = WallPacer(2.0)
+        assert pacer.delay(10.0, 100.0) == 0.0
+        assert pacer.delay(11.0, 100.1) == pytest.approx(0.4)
+        assert pacer.delay(11.0, 100.6) == 0.0
+
+    def test_reanchors_instead_of_bursting_after_a_hold(self) -> None:
+        """Falling far behind (a slow participant) restarts the schedule from now."""
+        pacer = WallPacer(1.0, max_behind=0.25)
+        pacer.delay(0.0, 0.0)
+        assert pacer.delay(1.0, 5.0) == 0.0  # 4 s late: re-anchored
+        assert pacer.delay(1.5, 5.0) == pytest.approx(0.5)
+
+
+def test_participant_names_come_from_either_key() -> None:
+    """Ack keys and liveliness keys map to the same participant name."""
+    assert participant_name("pace/controller-robot1") == "controller-robot1"
+    assert participant_name("alive/pace/controller-robot1") == "controller-robot1"
