@@ -1,0 +1,1 @@
+"""The Nav2 stand-in: NavigateToPose over the bus (costmap, planner, controller, recoveries)."""

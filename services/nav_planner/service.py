@@ -1,0 +1,242 @@
+"""NavigateToPose over the bus for one robot, driving `{robot}/cmd_vel` at 20 Hz of sim time.
+
+Goal and cancel are queryables; ACTIVE / SUCCEEDED / ABORTED / CANCELED go out on
+`{robot}/nav/status`, feedback at 4 Hz on `{robot}/nav/feedback`, the followed path on
+`{robot}/nav/plan` whenever it changes. The robot's pose is composed like tf2 does it: the last
+map-frame pose (published by the pose service at the odometry rate) fixes map -> odom, and the
+newest odometry is composed onto it, so a pose service lagging a few ms costs nothing. The loop is
+a paced Clock participant, so the simulator cannot run ahead of the commands.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from bus_schema import keys, world
+from bus_schema.bus import Bus, Envelope
+from bus_schema.clock import Clock
+from bus_schema.messages import (
+    EStop,
+    LaserScan,
+    NavCancel,
+    NavCancelResponse,
+    NavFeedback,
+    NavGoal,
+    NavGoalResponse,
+    NavPlan,
+    NavState,
+    NavStatus,
+    Odometry,
+    RobotPose,
+    Twist,
+)
+from bus_schema.runtime import run, setup_logging
+from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_from_args
+from services.nav.costmap import Costmap
+from services.nav.geometry import Pose2, compose, inverse, wrap
+from services.nav.navigator import GoalSpec, Navigator, StatusEvent, StepResult
+from services.nav.odom_buffer import OdomBuffer
+
+log = logging.getLogger("auro.nav_planner")
+
+CONTROL_PERIOD = 0.05  # [sim s], Nav2's 20 Hz controller
+POSE_MAX_AGE = 2.0  # a map pose older than this no longer fixes map -> odom [sim s]
+
+
+@dataclass(frozen=True)
+class NavSettings:
+    robot: str
+    robots: int
+    with_obstacles: bool = True
+
+
+class PoseTracker:
+    """map -> odom from the pose service, composed with the newest odometry (tf2's lookup)."""
+
+    def __init__(self) -> None:
+        self.odom = OdomBuffer()
+        self.map_from_odom: Pose2 | None = None
+        self.fixed_at = -math.inf  # stamp of the map pose that fixed map -> odom [s]
+        self.localised = True
+
+    def on_odom(self, env: Envelope[Odometry]) -> None:
+        m = env.msg
+        self.odom.add(m.stamp, (m.x, m.y, m.yaw))
+
+    def on_pose(self, env: Envelope[RobotPose]) -> None:
+        m = env.msg
+        odom_pose = self.odom.at(m.stamp)
+        if odom_pose is None:  # no odometry at that stamp yet: trust the pose as it is
+            self.map_from_odom = None if not self.odom.stamps else compose((m.x, m.y, m.yaw), inverse(self.odom.poses[-1]))
+        else:
+            self.map_from_odom = compose((m.x, m.y, m.yaw), inverse(odom_pose))
+        self.fixed_at = m.stamp
+        self.localised = m.localised
+
+    def pose(self, now: float) -> tuple[Pose2 | None, float]:
+        """Map pose and its stamp [s]; None when map -> odom is unknown, stale or untrusted."""
+        if self.map_from_odom is None or not self.odom.stamps or not self.localised:
+            return None, -math.inf
+        if now - self.fixed_at > POSE_MAX_AGE:
+            return None, self.fixed_at
+        return compose(self.map_from_odom, self.odom.poses[-1]), self.odom.stamps[-1]
+
+    def at(self, stamp: float) -> Pose2 | None:
+        if self.map_from_odom is None:
+            return None
+        odom_pose = self.odom.at(stamp)
+        return None if odom_pose is None else compose(self.map_from_odom, odom_pose)
+
+
+class NavPlannerService:
+    def __init__(self, bus: Bus, settings: NavSettings, clock: Clock) -> None:
+        self.bus = bus
+        self.settings = settings
+        self.clock = clock
+        grid = world.occupancy_grid(settings.with_obstacles)
+        self.nav = Navigator(Costmap(grid), Costmap(grid))
+        self.tracker = PoseTracker()
+        self.robot = settings.robot
+        self._scan: LaserScan | None = None
+        self._k_cmd = keys.cmd_vel(self.robot)
+        self._k_status = keys.nav_status(self.robot)
+        self._k_feedback = keys.nav_feedback(self.robot)
+        self._k_plan = keys.nav_plan(self.robot)
+        self._estop = False
+        self.ticks = 0
+
+    # --- bus inputs -----------------------------------------------------------------------------
+
+    def on_scan(self, env: Envelope[LaserScan]) -> None:
+        self._scan = env.msg
+
+    def on_estop(self, env: Envelope[EStop]) -> None:
+        if env.msg.engaged != self._estop:
+            log.warning("e-stop %s by %r", "engaged" if env.msg.engaged else "released", env.msg.source)
+        self._estop = env.msg.engaged
+
+    def on_goal(self, goal: NavGoal) -> NavGoalResponse:
+        spec = GoalSpec(goal.goal_id, goal.x, goal.y, goal.yaw, goal.xy_tolerance, goal.yaw_tolerance, goal.time_limit)
+        accepted, reason, events = self.nav.accept(spec, self.clock.now)
+        self._publish_statuses(events)
+        if accepted:
+            yaw = "any" if goal.yaw is None else f"{goal.yaw:.2f}"
+            log.info("goal %s accepted: (%.2f, %.2f) yaw %s, tolerance %.2f m %s", goal.goal_id, goal.x, goal.y, yaw,
+                     goal.xy_tolerance, goal.behaviour)  # fmt: skip
+        else:
+            log.warning("goal %s rejected: %s", goal.goal_id, reason)
+        return NavGoalResponse(goal_id=goal.goal_id, accepted=accepted, reason=reason)
+
+    def on_cancel(self, cancel: NavCancel) -> NavCancelResponse:
+        canceled, reason, events = self.nav.cancel(cancel.goal_id)
+        self._publish_statuses(events)
+        if canceled:
+            self._publish_twist(0.0, 0.0)
+            log.info("goal %s canceled", events[0].goal_id)
+        return NavCancelResponse(goal_id=events[0].goal_id if events else cancel.goal_id, canceled=canceled, reason=reason)
+
+    # --- outputs ---------------------------------------------------------------------------------
+
+    def _publish_twist(self, linear: float, angular: float) -> None:
+        self.bus.publish(self._k_cmd, Twist(stamp=self.clock.now, linear_x=linear, angular_z=angular))
+
+    def _publish_statuses(self, events: list[StatusEvent]) -> None:
+        for e in events:
+            self.bus.publish(
+                self._k_status,
+                NavStatus(stamp=self.clock.now, goal_id=e.goal_id, state=e.state, reason=e.reason, detail=e.detail[:256]),
+            )
+            if e.state is not NavState.ACTIVE:
+                log.info("goal %s %s %s %s", e.goal_id, e.state.value, e.reason.value, e.detail)
+
+    def _publish(self, res: StepResult) -> None:
+        now = self.clock.now
+        self._publish_twist(res.linear, res.angular)
+        self._publish_statuses(res.statuses)
+        for note in res.notes:
+            log.info("%s", note)
+        if res.plan is not None:
+            goal_id, pts = res.plan
+            points = [(round(float(x), 3), round(float(y), 3)) for x, y in pts[:10000]]
+            self.bus.publish(self._k_plan, NavPlan(stamp=now, goal_id=goal_id, points=points))
+        fb = res.feedback
+        if fb is not None:
+            x, y, yaw = fb.pose
+            self.bus.publish(
+                self._k_feedback,
+                NavFeedback(
+                    stamp=now, goal_id=fb.goal_id, distance_remaining=fb.distance_remaining,
+                    estimated_time_remaining=fb.estimated_time_remaining, navigation_time=fb.navigation_time,
+                    number_of_recoveries=fb.number_of_recoveries, x=x, y=y, yaw=wrap(yaw),
+                ),
+            )  # fmt: skip
+
+    # --- the loop ---------------------------------------------------------------------------------
+
+    def _feed_scan(self) -> None:
+        scan, self._scan = self._scan, None
+        if scan is None:
+            return
+        pose = self.tracker.at(scan.stamp)
+        if pose is None:
+            return
+        lidar = compose(pose, (world.LIDAR_POSITION[0], world.LIDAR_POSITION[1], 0.0))
+        n = len(scan.ranges)
+        angles = scan.angle_min + scan.angle_increment * np.arange(n, dtype=np.float64)
+        ranges = np.array([math.nan if r is None else r for r in scan.ranges], dtype=np.float64)
+        self.nav.on_scan(lidar, angles, ranges, scan.range_min, scan.range_max)
+
+    def tick(self, now: float) -> None:
+        self._feed_scan()
+        pose, stamp = self.tracker.pose(now)
+        res = self.nav.step(now, pose, stamp, self._estop)
+        self._publish(res)
+        self.ticks += 1
+
+
+async def run_nav_planner(bus: Bus, settings: NavSettings, stop: asyncio.Event) -> None:
+    clock = Clock(bus, participant=f"nav_planner-{settings.robot}")
+    service = NavPlannerService(bus, settings, clock)
+    bus.latest(keys.odom(settings.robot), Odometry).on_update.append(service.tracker.on_odom)
+    bus.latest(keys.pose(settings.robot), RobotPose).on_update.append(service.tracker.on_pose)
+    bus.latest(keys.scan(settings.robot), LaserScan).on_update.append(service.on_scan)
+    bus.latest(keys.ESTOP, EStop).on_update.append(service.on_estop)
+    bus.serve(keys.nav_goal(settings.robot), NavGoal, service.on_goal)
+    bus.serve(keys.nav_cancel(settings.robot), NavCancel, service.on_cancel)
+    log.info("nav planner up for %s (obstacles %s); waiting for the clock", settings.robot, settings.with_obstacles)
+    await clock.wait_started()
+    async for now in clock.every(CONTROL_PERIOD):
+        if stop.is_set():
+            break
+        service.tick(now)
+
+
+def parse_args(argv: list[str] | None) -> tuple[NavSettings, ZenohSettings]:
+    parser = argparse.ArgumentParser(prog="python -m services.nav_planner", description=__doc__)
+    parser.add_argument("--robot", required=True, help="robot id, robot1 .. robot3")
+    parser.add_argument("--robots", type=int, default=1, help="fleet size (1..3)")
+    parser.add_argument("--no-obstacles", action="store_true", help="plan on the map without the four obstacles")
+    add_zenoh_args(parser)
+    args = parser.parse_args(argv)
+    if not 1 <= args.robots <= world.MAX_ROBOTS:
+        parser.error(f"--robots must be 1..{world.MAX_ROBOTS}, got {args.robots}")
+    if args.robot not in world.robot_ids(args.robots):
+        fleet = ", ".join(world.robot_ids(args.robots))
+        parser.error(f"--robot must be one of {fleet} for a fleet of {args.robots}, got {args.robot!r}")
+    try:
+        zsettings = settings_from_args(args)
+    except ValueError as exc:
+        parser.error(str(exc))
+    return NavSettings(args.robot, args.robots, not args.no_obstacles), zsettings
+
+
+def main(argv: list[str] | None = None) -> int:
+    settings, zsettings = parse_args(argv)
+    setup_logging("nav_planner", settings.robot)
+    return run(zsettings, f"nav_planner-{settings.robot}", lambda bus, stop: run_nav_planner(bus, settings, stop))

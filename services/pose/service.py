@@ -1,0 +1,145 @@
+"""The Robot Position node: RobotPose on `{robot}/pose` at the odometry rate.
+
+map -> odom starts as the robot's start pose (the simulator's odom frame starts at 0, 0, 0
+there) and is corrected on every scan by `services.nav.localiser` (likelihood-field scan-to-map
+registration), so odometry drift does not accumulate. A restarted service starts again from
+the start pose composed with the (continuous) odometry and re-converges on the next scans.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from bus_schema import keys, world
+from bus_schema.bus import Bus, Envelope
+from bus_schema.messages import LaserScan, Odometry, RobotPose
+from bus_schema.runtime import run, setup_logging
+from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_from_args
+from services.nav.geometry import Pose2, wrap
+from services.nav.localiser import Localiser
+from services.nav.odom_buffer import OdomBuffer
+
+log = logging.getLogger("auro.pose")
+
+STATS_PERIOD = 30.0  # [sim s] between localisation summaries in the log
+
+
+@dataclass(frozen=True)
+class PoseSettings:
+    robot: str
+    robots: int
+    initial_pose: Pose2  # map-frame start pose = map -> odom at sim start [m, m, rad]
+    with_obstacles: bool = True
+    localise: bool = True
+
+
+class PoseService:
+    def __init__(self, bus: Bus, settings: PoseSettings) -> None:
+        self.bus = bus
+        self.settings = settings
+        self.localiser = Localiser(world.occupancy_grid(settings.with_obstacles), settings.initial_pose)
+        self.odom = OdomBuffer()
+        self.pending: LaserScan | None = None
+        self._key = keys.pose(settings.robot)
+        self._last_stats = 0.0
+        self._rejected_logged = 0
+
+    def on_odom(self, env: Envelope[Odometry]) -> None:
+        msg = env.msg
+        odom_pose = (msg.x, msg.y, msg.yaw)
+        self.odom.add(msg.stamp, odom_pose)
+        if self.pending is not None and self.pending.stamp <= msg.stamp + 1e-9:
+            scan, self.pending = self.pending, None
+            self._register(scan)
+        x, y, yaw = self.localiser.map_pose(odom_pose)
+        if not (abs(x) <= 10 and abs(y) <= 10):
+            log.warning("pose estimate (%.2f, %.2f) left the arena; not publishing", x, y)
+            return
+        self.bus.publish(self._key, RobotPose(stamp=msg.stamp, x=x, y=y, yaw=wrap(yaw), localised=self.localiser.localised))
+        if msg.stamp - self._last_stats >= STATS_PERIOD:
+            self._last_stats = msg.stamp
+            sx, sy, sth = self.localiser.sigma
+            log.info(
+                "sim %.0f s: pose (%.2f, %.2f, %.2f), std (%.3f m, %.3f m, %.3f rad), %d scans matched, %d refused",
+                msg.stamp, x, y, yaw, sx, sy, sth, self.localiser.updates, self.localiser.rejected,
+            )  # fmt: skip
+
+    def on_scan(self, env: Envelope[LaserScan]) -> None:
+        if not self.settings.localise:
+            return
+        scan = env.msg
+        if scan.stamp <= self.odom.newest + 1e-9:
+            self._register(scan)
+        else:
+            self.pending = scan  # its odometry has not arrived yet
+
+    def _register(self, scan: LaserScan) -> None:
+        odom_pose = self.odom.at(scan.stamp)
+        if odom_pose is None:
+            return
+        n = len(scan.ranges)
+        angles = scan.angle_min + scan.angle_increment * np.arange(n, dtype=np.float64)
+        ranges = np.array([math.nan if r is None else r for r in scan.ranges], dtype=np.float64)
+        result = self.localiser.update(odom_pose, ranges, angles, scan.range_min, scan.range_max)
+        if not result.accepted and self.localiser.rejected - self._rejected_logged >= 25:
+            self._rejected_logged = self.localiser.rejected
+            log.warning("scan at %.2f s not matched (%s); %d refused so far", scan.stamp, result.reason, self.localiser.rejected)
+
+
+async def run_pose(bus: Bus, settings: PoseSettings, stop: asyncio.Event) -> None:
+    service = PoseService(bus, settings)
+    bus.latest(keys.odom(settings.robot), Odometry).on_update.append(service.on_odom)
+    bus.latest(keys.scan(settings.robot), LaserScan).on_update.append(service.on_scan)
+    x, y, yaw = settings.initial_pose
+    log.info("pose service up: map -> odom starts at (%.2f, %.2f, %.2f); scan matching %s", x, y, yaw,
+             "on" if settings.localise else "off")  # fmt: skip
+    await stop.wait()
+
+
+def _parse_pose(text: str) -> Pose2:
+    parts = [float(v) for v in text.split(",")]
+    if len(parts) != 3 or not all(math.isfinite(v) for v in parts):
+        raise ValueError(text)
+    return parts[0], parts[1], parts[2]
+
+
+def parse_args(argv: list[str] | None) -> tuple[PoseSettings, ZenohSettings]:
+    parser = argparse.ArgumentParser(prog="python -m services.pose", description=__doc__)
+    parser.add_argument("--robot", required=True, help="robot id, robot1 .. robot3")
+    parser.add_argument("--robots", type=int, default=1, help="fleet size (1..3), for the start pose")
+    parser.add_argument("--initial-pose", help="map-frame start pose x,y,yaw [m, m, rad]; default: the fleet's start pose")
+    parser.add_argument("--no-obstacles", action="store_true", help="localise on the map without the four obstacles")
+    parser.add_argument("--no-localise", action="store_true", help="odometry only (no scan matching)")
+    add_zenoh_args(parser)
+    args = parser.parse_args(argv)
+    if not 1 <= args.robots <= world.MAX_ROBOTS:
+        parser.error(f"--robots must be 1..{world.MAX_ROBOTS}, got {args.robots}")
+    if args.robot not in world.robot_ids(args.robots):
+        fleet = ", ".join(world.robot_ids(args.robots))
+        parser.error(f"--robot must be one of {fleet} for a fleet of {args.robots}, got {args.robot!r}")
+    if args.initial_pose is None:
+        initial = world.start_pose(args.robot, args.robots)
+    else:
+        try:
+            initial = _parse_pose(args.initial_pose)
+        except ValueError:
+            parser.error(f"--initial-pose must be three finite numbers x,y,yaw, got {args.initial_pose!r}")
+        if not world.occupancy_grid(not args.no_obstacles).is_free(initial[0], initial[1]):
+            parser.error(f"--initial-pose ({initial[0]}, {initial[1]}) is not a free cell of the map")
+    try:
+        zsettings = settings_from_args(args)
+    except ValueError as exc:
+        parser.error(str(exc))
+    return PoseSettings(args.robot, args.robots, initial, not args.no_obstacles, not args.no_localise), zsettings
+
+
+def main(argv: list[str] | None = None) -> int:
+    settings, zsettings = parse_args(argv)
+    setup_logging("pose", settings.robot)
+    return run(zsettings, f"pose-{settings.robot}", lambda bus, stop: run_pose(bus, settings, stop))
