@@ -1,0 +1,1 @@
+"""The mission recorder: everything on the bus worth seeing, as a rerun recording on sim time."""

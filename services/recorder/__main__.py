@@ -1,0 +1,57 @@
+"""`python -m services.recorder --out DIR [--robots N]`: the rerun recording DIR/recording.rrd."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import sys
+from pathlib import Path
+
+from bus_schema import world
+from bus_schema.bus import Bus
+from bus_schema.runtime import run, setup_logging
+from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_from_args
+from services.recorder.recorder import Recorder, RecorderSettings
+
+PROCESS = "recorder"
+log = logging.getLogger("auro.recorder")
+
+
+async def record(bus: Bus, settings: RecorderSettings, stop: asyncio.Event) -> None:
+    """Record until `stop` is set (or the runtime cancels us), then flush and close the file."""
+    recorder = Recorder(bus, settings)
+    try:
+        recorder.start()
+        log.info("recording to %s", recorder.path)
+        await stop.wait()
+    finally:
+        recorder.close()
+        log.info("closed %s (%s)", recorder.path, ", ".join(f"{k}: {v}" for k, v in sorted(recorder.logged.items())))
+
+
+def parse_args(argv: list[str] | None) -> tuple[RecorderSettings, ZenohSettings]:
+    parser = argparse.ArgumentParser(prog="python -m services.recorder", description=__doc__)
+    parser.add_argument("--out", type=Path, required=True, help="output directory for recording.rrd")
+    parser.add_argument("--robots", type=int, default=1, help="fleet size (1..3)")
+    add_zenoh_args(parser)
+    args = parser.parse_args(argv)
+    if args.out.exists() and not args.out.is_dir():
+        parser.error(f"--out {args.out} exists and is not a directory")
+    if not 1 <= args.robots <= world.MAX_ROBOTS:
+        parser.error(f"--robots must be 1..{world.MAX_ROBOTS}, got {args.robots}")
+    try:
+        zsettings = settings_from_args(args)
+    except ValueError as exc:
+        parser.error(str(exc))
+    return RecorderSettings(out=args.out, robots=args.robots), zsettings
+
+
+def main(argv: list[str] | None = None) -> int:
+    settings, zsettings = parse_args(argv)
+    setup_logging(PROCESS)
+    return run(zsettings, PROCESS, lambda bus, stop: record(bus, settings, stop))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
