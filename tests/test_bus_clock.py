@@ -1,0 +1,117 @@
+"""Sim time over the real router: sleep and every follow published stamps, and a paced
+participant holds its pacing token and acks the time it waits for."""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Callable
+
+import pytest
+from conftest import settle
+
+from bus_schema import keys
+from bus_schema.bus import Bus
+from bus_schema.clock import Clock
+from bus_schema.messages import Clock as ClockMsg
+from bus_schema.messages import PaceAck
+
+
+async def until(predicate: Callable[[], bool], timeout: float = 10.0) -> None:
+    """Poll a condition that has no event of its own (e.g. a Clock's `now`)."""
+    async with asyncio.timeout(timeout):
+        while not predicate():  # noqa: ASYNC110 - `now` has no event to wait on
+            await asyncio.sleep(0.01)
+
+
+async def tick(sim: Bus, clock: Clock, stamp: float) -> None:
+    """Publish `stamp` and wait until `clock` has seen it."""
+    sim.publish(keys.CLOCK, ClockMsg(stamp=stamp))
+    await until(lambda: clock.started.is_set() and clock.now >= stamp)
+
+
+class TestSleep:
+    async def test_now_is_zero_before_the_first_tick(self, bus: Bus) -> None:
+        """Before any clock message, now is 0 and wait_started times out."""
+        clock = Clock(bus)
+        assert clock.now == 0.0
+        with pytest.raises(TimeoutError):
+            await clock.wait_started(0.2)
+
+    async def test_sleep_returns_when_sim_time_reaches_the_deadline(self, bus: Bus, bus2: Bus) -> None:
+        """sleep(1.0) at t=0 is still pending at t=0.9 and returns at t=1.0, whatever the wall time."""
+        clock = Clock(bus)
+        await settle()
+        await tick(bus2, clock, 0.0)
+        sleeper = asyncio.create_task(clock.sleep(1.0))
+        for stamp in (0.3, 0.6, 0.9):
+            await tick(bus2, clock, stamp)
+            assert not sleeper.done()
+        await tick(bus2, clock, 1.0)
+        await asyncio.wait_for(sleeper, 5)
+
+    async def test_stale_stamps_do_not_move_time_back(self, bus: Bus, bus2: Bus) -> None:
+        """A stamp older than now (e.g. a restarted publisher's late sample) is ignored."""
+        clock = Clock(bus)
+        await settle()
+        await tick(bus2, clock, 5.0)
+        bus2.publish(keys.CLOCK, ClockMsg(stamp=2.0))
+        await tick(bus2, clock, 5.5)
+        assert clock.now == 5.5
+
+    async def test_sleep_until_the_past_returns_at_once(self, bus: Bus, bus2: Bus) -> None:
+        """sleep_until a time already reached does not wait for another tick."""
+        clock = Clock(bus)
+        await settle()
+        await tick(bus2, clock, 3.0)
+        await asyncio.wait_for(clock.sleep_until(2.0), 1)
+
+
+class TestPacing:
+    async def test_paced_clock_holds_a_pace_token(self, bus: Bus, bus2: Bus) -> None:
+        """A participant's clock declares alive/pace/{name}, seen by the simulator side."""
+        watch = bus2.alive(keys.ALL_PACE_ALIVE)
+        Clock(bus, participant="ctrl")
+        await watch.wait_for(lambda t: keys.alive_pace("ctrl") in t, 10)
+
+    async def test_paced_sleep_acks_the_awaited_time(self, bus: Bus, bus2: Bus) -> None:
+        """Each sleep publishes PaceAck(awaiting=deadline) once; an unpaced clock publishes none."""
+        acks = bus2.reliable(keys.ALL_PACE, PaceAck)
+        paced = Clock(bus, participant="nav")
+        plain = Clock(bus)
+        await settle()
+        await tick(bus2, paced, 1.0)
+        await until(lambda: plain.now == 1.0)
+        task = asyncio.create_task(paced.sleep(0.5))
+        plain_task = asyncio.create_task(plain.sleep(0.5))
+        ack = await acks.recv(10)
+        assert ack.key == keys.pace("nav")
+        assert ack.msg == PaceAck(participant="nav", awaiting=1.5)
+        await tick(bus2, paced, 1.5)
+        await asyncio.wait_for(asyncio.gather(task, plain_task), 5)
+        await tick(bus2, paced, 1.6)
+        assert len(acks) == 0  # nothing from the unpaced clock, no repeat ack
+
+    async def test_every_runs_lock_step_with_a_pacing_simulator(self, bus: Bus, bus2: Bus) -> None:
+        """every(0.25) over 0.1 s ticks yields the first stamp at or after each period, without
+        drift, against a simulator that never publishes past the last ack plus its lag."""
+        lag = 0.05
+        acks = bus2.reliable(keys.pace("loop"), PaceAck)
+        clock = Clock(bus, participant="loop")
+        await settle()
+        seen: list[float] = []
+
+        async def consumer() -> None:
+            async for t in clock.every(0.25):
+                seen.append(t)
+                if len(seen) == 5:
+                    return
+
+        task = asyncio.create_task(consumer())
+        awaiting = -1.0
+        for i in range(11):
+            stamp = round(i * 0.1, 3)
+            while i > 0 and stamp > awaiting + lag + 1e-9:  # the simulator's pacing rule
+                awaiting = (await acks.recv(10)).msg.awaiting
+            await tick(bus2, clock, stamp)
+        await asyncio.wait_for(task, 5)
+        assert seen == [0.0, 0.3, 0.5, 0.8, 1.0]
