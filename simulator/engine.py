@@ -84,6 +84,7 @@ class Simulation:
             self.arena.add_item(item.item_id, item.colour.value)
         self._sync_items()
         self._item_period = round(world.ITEM_RULE_PERIOD / cfg.dt)
+        self.rules_checked = False  # whether the last step ran an item rule check
 
     @property
     def time(self) -> float:
@@ -134,7 +135,8 @@ class Simulation:
             self._move(robot, linear, angular, dt)
         self.steps += 1
         events: list[ItemEvent] = []
-        if self.steps % self._item_period == 0:
+        self.rules_checked = self.steps % self._item_period == 0
+        if self.rules_checked:
             events = self.rules.check(self.time, {r.robot_id: (r.pose[0], r.pose[1]) for r in self.robots})
             if events:
                 self._sync_items()

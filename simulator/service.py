@@ -14,13 +14,14 @@ import logging
 import math
 import sys
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
+import zenoh
 
 from bus_schema import keys, world
 from bus_schema.bus import Bus, Envelope
+from bus_schema.codec import DecodeError, decode
 from bus_schema.messages import (
     CameraFrame,
     Clock,
@@ -299,6 +300,54 @@ class Every:
         return True
 
 
+class OrderedInbox:
+    """cmd_vel and pace acks through ONE zenoh subscriber, so they keep their send order.
+
+    zenoh-python runs each subscriber's callback on its own thread, so a command and the pace
+    ack a driver sends right after it can reach the event loop in either order through two
+    subscriptions, and the clock would then step past the command's stamp before applying it.
+    One subscription on `*/*` (remote origin only: not our own odom, scans and truth) keeps
+    the order; other keys that match are discarded by name before any decoding.
+    """
+
+    def __init__(self, bus: Bus, sim: Simulation, acks: dict[str, float], wake: asyncio.Event) -> None:
+        self.bus, self.sim, self.acks, self.wake = bus, sim, acks, wake
+        self._robots = set(sim.robot_ids)
+        loop = bus.loop
+
+        def callback(sample: zenoh.Sample) -> None:
+            # zenoh thread: copy out and hand over, nothing more (the loop may be closing).
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(self._on_payload, str(sample.key_expr), sample.payload.to_bytes())
+
+        self._sub = bus.session.declare_subscriber(bus.key("*/*"), callback, allowed_origin=zenoh.Locality.REMOTE)
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            self._sub.undeclare()  # type: ignore[no-untyped-call]
+
+    def _on_payload(self, key: str, payload: bytes) -> None:
+        rel = keys.relative(key, self.bus.namespace)
+        head, _, tail = rel.partition("/")
+        if tail == "cmd_vel" and head in self._robots:
+            try:
+                twist = decode(Twist, payload)
+            except DecodeError as exc:
+                self.bus.rejections.warning(f"sub:{rel}", "dropped message on %s: %s", rel, exc)
+                return
+            if abs(twist.stamp - self.sim.time) > 0.1:
+                log.debug("cmd_vel for %s stamped %.3f applied at sim %.3f", head, twist.stamp, self.sim.time)
+            self.sim.command(head, twist.linear_x, twist.angular_z)
+        elif head == "pace":
+            try:
+                ack = decode(PaceAck, payload)
+            except DecodeError as exc:
+                self.bus.rejections.warning(f"sub:{rel}", "dropped message on %s: %s", rel, exc)
+                return
+            self.acks[tail] = ack.awaiting
+            self.wake.set()
+
+
 async def run_simulator(bus: Bus, settings: Settings, stop: asyncio.Event) -> None:
     sim = Simulation(
         SimConfig(
@@ -320,15 +369,8 @@ async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Eve
     out = Publisher(bus, sim, settings)
     wake = asyncio.Event()
 
-    def command_handler(robot_id: str) -> Callable[[Envelope[Twist]], None]:
-        def handle(env: Envelope[Twist]) -> None:
-            sim.command(robot_id, env.msg.linear_x, env.msg.angular_z)
-
-        return handle
-
-    for rid in sim.robot_ids:
-        bus.latest(keys.cmd_vel(rid), Twist).on_update.append(command_handler(rid))
-
+    acks: dict[str, float] = {}
+    inbox = OrderedInbox(bus, sim, acks, wake)
     estop = bus.latest(keys.ESTOP, EStop)
 
     def on_estop(env: Envelope[EStop]) -> None:
@@ -338,8 +380,6 @@ async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Eve
 
     estop.on_update.append(on_estop)
     pace_alive = bus.alive(keys.ALL_PACE_ALIVE)
-    pace_acks = bus.latest(keys.ALL_PACE, PaceAck)
-    pace_acks.on_update.append(lambda _env: wake.set())
     pace_alive.listeners.append(lambda _key, _alive: wake.set())
     gate = PaceGate(lag=settings.lag, stall_timeout=settings.stall_timeout)
     pacer = WallPacer(settings.speed)
@@ -373,9 +413,9 @@ async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Eve
                 "only %d of %d paced participants after %.0f s; starting anyway",
                 len(pace_alive.tokens), settings.await_participants, settings.await_timeout,
             )  # fmt: skip
-    out.clock()
     out.item_state()
     publish_due()
+    out.clock()
 
     end_step = round(settings.duration / settings.dt)
     wall_start = time.monotonic()
@@ -384,7 +424,6 @@ async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Eve
         target = round((sim.steps + 1) * settings.dt, 9)
         now_wall = time.monotonic()
         live = [participant_name(k) for k in pace_alive.tokens]
-        acks = {participant_name(k): env.msg.awaiting for k, env in pace_acks.by_key().items()}
         decision = gate.decide(target, live, acks, now_wall)
         for name in decision.skipped:
             log.warning("paced participant %s stalled for %.1f s at sim %.2f s; skipping it until it acks", name,
@@ -403,11 +442,13 @@ async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Eve
         if delay > 0:
             await asyncio.sleep(delay)
         sim.step()
-        out.clock()
-        if sim.steps % sim._item_period == 0:
+        # Sensors first, then the clock: a participant woken by stamp t finds data of t sent.
+        if sim.rules_checked:
             out.item_state()
         publish_due()
+        out.clock()
         await asyncio.sleep(0)  # hand the loop to incoming commands and acks
+    inbox.close()
     wall = time.monotonic() - wall_start
     if stop.is_set():
         log.info("stopped at sim %.2f s", sim.time)

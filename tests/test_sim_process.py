@@ -1,0 +1,151 @@
+"""`python -m simulator` as a real process on the test router: it publishes every key, obeys
+cmd_vel under pacing, exits 0 at --duration, and gives the same outcome at --speed max and 1."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import subprocess
+import sys
+from typing import Any
+
+import pytest
+from conftest import ROOT, settle, stop_group
+
+from bus_schema import keys
+from bus_schema.bus import Bus
+from bus_schema.clock import Clock
+from bus_schema.messages import (
+    Clock as ClockMsg,
+)
+from bus_schema.messages import (
+    ItemHolders,
+    ItemList,
+    ItemLog,
+    LaserScan,
+    MissionInfo,
+    Odometry,
+    SimTruth,
+    Twist,
+)
+from simulator.service import main
+
+
+def start_simulator(env: dict[str, str], *args: str) -> subprocess.Popen[bytes]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "simulator", *args],
+        cwd=ROOT,
+        env=env,
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+
+
+async def wait_exit(proc: subprocess.Popen[bytes], timeout: float) -> int:
+    return await asyncio.to_thread(proc.wait, timeout)
+
+
+async def drive_paced(bus: Bus, clock: Clock, until: float, command: Any) -> None:
+    """A deterministic paced driver: every 0.1 s of sim time publish command(t) for robot1."""
+    await clock.wait_started(30)
+    async for t in clock.every(0.1):
+        if t >= until - 1e-9:
+            break
+        v, w = command(t)
+        bus.publish(keys.cmd_vel("robot1"), Twist(stamp=t, linear_x=v, angular_z=w))
+
+
+class TestSimulatorProcess:
+    async def test_publishes_every_key_obeys_cmd_vel_and_exits_at_duration(self, bus: Bus, proc_env: dict[str, str]) -> None:
+        """Two robots: robot1 driven at 0.2 m/s moves ~0.2 m per second, robot2 stays put,
+        every simulator key carries data, and the process exits 0 with a final truth at 3 s."""
+        subs = {
+            "clock": bus.latest(keys.CLOCK, ClockMsg),
+            "mission": bus.latest(keys.SIM_MISSION, MissionInfo),
+            "truth": bus.latest(keys.SIM_TRUTH, SimTruth),
+            "holders": bus.latest(keys.ITEM_HOLDERS, ItemHolders),
+            "log": bus.latest(keys.ITEM_LOG, ItemLog),
+        }
+        per_robot: dict[str, Any] = {}
+        for rid in ("robot1", "robot2"):
+            per_robot[f"odom-{rid}"] = bus.latest(keys.odom(rid), Odometry)
+            per_robot[f"scan-{rid}"] = bus.latest(keys.scan(rid), LaserScan)
+            per_robot[f"items-{rid}"] = bus.latest(keys.items(rid), ItemList)
+        alive = bus.alive(keys.alive("simulator"))
+        clock = Clock(bus, participant="test-driver")  # paced: the simulator waits for us
+        await settle()
+        proc = start_simulator(proc_env, "--robots", "2", "--duration", "3", "--speed", "max", "--seed", "4")
+        try:
+            await drive_paced(bus, clock, 2.0, lambda t: (0.2, 0.0))
+            odom = await per_robot["odom-robot1"].first(5)
+            moved_at = odom.stamp
+            assert keys.alive("simulator") in alive.tokens
+            await clock.sleep_until(3.0)
+            assert await wait_exit(proc, 30) == 0
+        finally:
+            stop_group(proc)
+        # Commands ran from about t=0 to 2.0 (+ the 0.5 s command timeout), at 0.2 m/s.
+        assert moved_at >= 1.9
+        final1 = per_robot["odom-robot1"].value
+        assert final1.x == pytest.approx(0.2 * 2.5, abs=0.03)
+        assert final1.y == pytest.approx(0.0, abs=1e-6)
+        assert per_robot["odom-robot2"].value.x == 0.0
+        for name, sub in {**subs, **per_robot}.items():
+            assert sub.value is not None, name
+        truth = subs["truth"].value
+        assert truth.stamp == pytest.approx(3.0)
+        assert [r.robot_id for r in truth.robots] == ["robot1", "robot2"]
+        assert truth.robots[0].x == pytest.approx(-3.5 + final1.x, abs=1e-6)
+        assert len(subs["holders"].value.data) == 2
+        assert subs["mission"].value.seed == 4 and subs["mission"].value.robots == 2
+        scan = per_robot["scan-robot1"].value
+        assert len(scan.ranges) == 360 and scan.angle_min == 0.0
+
+    async def test_speed_max_and_speed_one_give_the_same_outcome(self, bus: Bus, proc_env: dict[str, str]) -> None:
+        """With lag 0 a deterministic paced driver ends at the same pose at either speed."""
+        poses = []
+        for speed in ("max", "1"):
+            truth = bus.latest(keys.SIM_TRUTH, SimTruth)
+            clock = Clock(bus, participant=f"test-driver-{speed}")
+            await settle()
+            proc = start_simulator(proc_env, "--duration", "2", "--speed", speed, "--lag", "0", "--seed", "2")
+            try:
+                await drive_paced(bus, clock, 2.0, lambda t: (0.2, 1.2 * math.sin(2.0 * t)))
+                await clock.sleep_until(2.0)
+                assert await wait_exit(proc, 30) == 0
+            finally:
+                stop_group(proc)
+            final = truth.value
+            assert final is not None and final.stamp == pytest.approx(2.0)
+            poses.append((final.robots[0].x, final.robots[0].y, final.robots[0].yaw))
+            truth.close()
+        assert poses[0] == pytest.approx(poses[1], abs=1e-9)
+        assert poses[0][0] > -3.5 + 0.2  # it did drive
+
+
+class TestCommandLine:
+    @pytest.mark.parametrize(
+        "argv",
+        [
+            ["--duration", "0"],
+            ["--duration", "-5"],
+            ["--robots", "4"],
+            ["--robots", "0"],
+            ["--speed", "0"],
+            ["--speed", "fast"],
+            ["--speed", "nan"],
+            ["--camera", "hd"],
+            ["--camera-rate", "0"],
+            ["--odom-noise", "-0.1"],
+            ["--lag", "-1"],
+            ["--stall-timeout", "0"],
+            ["--publish-frames"],
+        ],
+    )
+    def test_bad_values_are_refused(self, argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
+        """Each bad flag exits 2 with a message naming the problem."""
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        assert exc.value.code == 2
+        assert "error" in capsys.readouterr().err
