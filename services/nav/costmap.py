@@ -92,22 +92,19 @@ class Costmap:
 
     def clearance_at(self, xy: F64) -> F64:
         """Bilinearly interpolated clearance [m] at map points xy (shape (..., 2)); negative off-grid."""
-        fx = (xy[..., 0] - self.origin[0]) / self.resolution - 0.5
-        fy = (xy[..., 1] - self.origin[1]) / self.resolution - 0.5
-        c0 = np.floor(fx).astype(np.intp)
-        r0 = np.floor(fy).astype(np.intp)
+        inv = 1.0 / self.resolution
+        fx = (xy[..., 0] - self.origin[0]) * inv - 0.5
+        fy = (xy[..., 1] - self.origin[1]) * inv - 0.5
+        # Off-grid points clamp onto the border cells, which are lethal (unknown) on this map.
+        fx = np.minimum(np.maximum(fx, 0.0), self.width - 1.000001)
+        fy = np.minimum(np.maximum(fy, 0.0), self.height - 1.000001)
+        c0 = fx.astype(np.intp)
+        r0 = fy.astype(np.intp)
         tx, ty = fx - c0, fy - r0
-        off = (c0 < 0) | (r0 < 0) | (c0 >= self.width - 1) | (r0 >= self.height - 1)
-        c0c = np.clip(c0, 0, self.width - 2)
-        r0c = np.clip(r0, 0, self.height - 2)
         g = self.clearance
-        v = (
-            g[r0c, c0c] * (1 - tx) * (1 - ty)
-            + g[r0c, c0c + 1] * tx * (1 - ty)
-            + g[r0c + 1, c0c] * (1 - tx) * ty
-            + g[r0c + 1, c0c + 1] * tx * ty
-        )
-        return np.where(off, -1.0, v)
+        top = g[r0, c0] + tx * (g[r0, c0 + 1] - g[r0, c0])
+        bottom = g[r0 + 1, c0] + tx * (g[r0 + 1, c0 + 1] - g[r0 + 1, c0])
+        return np.asarray(top + ty * (bottom - top))
 
     # --- layers ----------------------------------------------------------------------------------
 

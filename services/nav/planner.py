@@ -37,7 +37,7 @@ class PlanStatus(Enum):
 class PlannerParams:
     cost_weight: float = 3.0  # how strongly cost lengthens an edge (NavFn's cost factor)
     start_escape_radius: float = 0.40  # how far to look for a traversable cell from an inscribed start [m]
-    smooth_iterations: int = 60
+    smooth_iterations: int = 30
     smooth_weight: float = 0.3  # Nav2 simple smoother's w_smooth
     data_weight: float = 0.2  # and w_data
 
@@ -194,20 +194,21 @@ class Planner:
         return Plan(PlanStatus.OK, pts, cost=self.path_cost(pts), goal=goal_xy)
 
     def smooth(self, pts: F64) -> F64:
-        """Nav2 simple smoother: pull points towards their neighbours, keep the ends; a moved point
-        that would lose clearance below the inscribed radius is put back."""
+        """Nav2 simple smoother: pull points towards their neighbours, keep the ends; the data term
+        keeps them within about a cell of the search's path, and a point that ends up with less
+        clearance than the inscribed radius (or than it had) is put back."""
         if len(pts) < 3:
             return pts
         p = self.params
         cm = self.costmap
         orig = pts.copy()
         out = pts.copy()
-        floor = cm.params.inscribed_radius
         for _ in range(p.smooth_iterations):
             mid = out[1:-1]
-            new = mid + p.data_weight * (orig[1:-1] - mid) + p.smooth_weight * (out[:-2] + out[2:] - 2 * mid)
-            ok = cm.clearance_at(new) >= np.minimum(floor, cm.clearance_at(mid))
-            out[1:-1] = np.where(ok[:, None], new, mid)
+            out[1:-1] = mid + p.data_weight * (orig[1:-1] - mid) + p.smooth_weight * (out[:-2] + out[2:] - 2 * mid)
+        floor = np.minimum(cm.params.inscribed_radius, cm.clearance_at(orig))
+        bad = cm.clearance_at(out) < floor
+        out[bad] = orig[bad]
         return out
 
     def path_cost(self, pts: F64) -> float:
