@@ -88,7 +88,9 @@ class TestCostmap:
 
 class TestPlanner:
     @pytest.mark.parametrize("home", HOMES)
-    def test_every_cluster_centre_is_reachable_from_home_with_clearance(self, planner: Planner, home: tuple[float, float]) -> None:  # noqa: E501
+    def test_every_cluster_centre_is_reachable_from_home_with_clearance(
+        self, planner: Planner, home: tuple[float, float]
+    ) -> None:
         """From each home spot a path reaches every possible cluster centre keeping the robot radius."""
         for goal in CLUSTER_CENTRES:
             plan = planner.plan(home, goal, 0.1)

@@ -65,7 +65,8 @@ class LocaliserParams:
     huber: float = 0.05  # residual beyond which a return is down-weighted [m]
     outlier: float = 0.25  # residual beyond which a return is ignored (other robots) [m]
     min_inliers: int = 40
-    min_inlier_ratio: float = 0.3
+    min_inlier_ratio: float = 0.5
+    max_rms: float = 0.06  # inlier residual RMS beyond which the match is refused [m]
     max_iterations: int = 12
     trans_noise: float = 0.05  # odometry drift [m per m]
     rot_noise: float = 0.05  # [rad per rad]
@@ -182,6 +183,8 @@ class Localiser:
         n_valid = len(points)
         if n_valid and inliers < p.min_inlier_ratio * n_valid:
             return MatchResult(False, prior, inliers, rms, self._sig(prior_cov), "most returns do not match the map"), prior_cov
+        if rms > p.max_rms:
+            return MatchResult(False, prior, inliers, rms, self._sig(prior_cov), "returns fit the map poorly"), prior_cov
         if math.hypot(pose[0] - prior[0], pose[1] - prior[1]) > p.max_correction:
             return MatchResult(False, prior, inliers, rms, self._sig(prior_cov), "correction too large"), prior_cov
         return MatchResult(True, pose, inliers, rms, self._sig(cov)), cov
