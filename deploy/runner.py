@@ -115,6 +115,7 @@ class Child:
     consecutive_failures: int = 0
     started_at: float = 0.0  # time.monotonic() of the current start
     exit_codes: list[int] = field(default_factory=list)
+    pids: list[int] = field(default_factory=list)  # of every start, for leak checks
 
     @property
     def name(self) -> str:
@@ -218,6 +219,7 @@ class Runner:
                 preexec_fn=self._preexec,
             )
         child.starts += 1
+        child.pids.append(child.proc.pid)
         child.started_at = time.monotonic()
         log.debug("started %s (pid %d)", child.name, child.proc.pid)
 
