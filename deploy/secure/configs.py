@@ -437,6 +437,33 @@ def write_deployment(topology: Topology, out: Path, passwords: Mapping[str, str]
     return written
 
 
+EXAMPLE_DIR = Path("/etc/auro")
+
+
+def example_configs() -> dict[str, dict[str, object]]:
+    """The documented one-robot example (deploy/secure/examples): file name -> config.
+
+    Paths point at /etc/auro and passwords are placeholders; generate real ones with `--out`.
+    """
+    topology = Topology(robots=("robot1",), cert_dir=EXAMPLE_DIR / "certs")
+    placeholder = "CHANGE-ME"
+    return {
+        f"{SIM_ROUTER}.json5": router_config(topology, SIM_ROUTER, EXAMPLE_DIR / f"users-{SIM_ROUTER}.txt"),
+        "router-robot1.json5": router_config(topology, "router-robot1", EXAMPLE_DIR / "users-router-robot1.txt", placeholder),
+        "client-nav_planner-robot1.json5": client_config(topology, "nav_planner-robot1", placeholder),
+        f"client-{VIEWER}.json5": client_config(topology, VIEWER, placeholder),
+    }
+
+
+def write_examples(out: Path) -> list[Path]:
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for name, config in example_configs().items():
+        write_json5(out / name, config, private=False)
+        paths.append(out / name)
+    return paths
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m deploy.secure.configs", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -453,7 +480,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cert-dir", type=Path, help="certificate directory (default OUT/certs)")
     parser.add_argument("--certs", action="store_true", help="also make test certificates in the cert directory")
     parser.add_argument("--no-mtls", action="store_true", help="clients do not present certificates (passwords only)")
+    parser.add_argument("--examples", action="store_true", help="write the documented one-robot example files into --out")
     args = parser.parse_args(argv)
+    if args.examples:
+        for path in write_examples(args.out):
+            sys.stdout.write(f"{path}\n")
+        return 0
     if not 1 <= args.robots <= 9:
         parser.error(f"--robots must be 1..9, got {args.robots}")
     robots = tuple(f"robot{i}" for i in range(1, args.robots + 1))
