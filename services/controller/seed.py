@@ -362,7 +362,6 @@ class SeedStrategy(Strategy):
                 Log(
                     f"{active.kind.value} goal: estimated time remaining {feedback.estimated_time_remaining:.1f} s, "
                     f"{feedback.distance_remaining:.2f} m to go",
-                    logging.DEBUG,
                 )
             )
 
