@@ -207,9 +207,7 @@ class TestAuthentication:
             pytest.param(None, id="no-credentials"),
         ],
     )
-    def test_a_session_without_valid_credentials_is_refused(
-        self, deployment: Deployment, usrpwd: dict[str, str] | None
-    ) -> None:
+    def test_a_session_without_valid_credentials_is_refused(self, deployment: Deployment, usrpwd: dict[str, str] | None) -> None:
         """A wrong, unknown or missing password does not open a session."""
         self.assert_refused(deployment, "nav_planner-robot1", **{"transport/auth/usrpwd": usrpwd})
 

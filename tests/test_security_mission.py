@@ -37,6 +37,15 @@ def start(argv: list[str] | tuple[str, ...], env: dict[str, str], log: Path) -> 
         return subprocess.Popen(argv, cwd=ROOT, env=env, start_new_session=True, stdout=sink, stderr=subprocess.STDOUT)
 
 
+def tail_logs(folder: Path) -> dict[str, str]:
+    return {p.stem: p.read_text(errors="replace")[-2000:] for p in folder.glob("*.log")}
+
+
+def read_csv(path: Path) -> list[dict[str, str]]:
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
 @pytest.fixture
 def secure(tmp_path: Path) -> Iterator[tuple[Topology, Written]]:
     sim = f"tls/127.0.0.1:{free_port()}"
@@ -53,8 +62,13 @@ def secure(tmp_path: Path) -> Iterator[tuple[Topology, Written]]:
     routers = []
     try:
         for router in topology.routers:
-            routers.append(start([sys.executable, "-m", "deploy.secure.router", "--zenoh-config", str(written.routers[router])],
-                                 dict(os.environ), tmp_path / f"{router}.log"))
+            routers.append(
+                start(
+                    [sys.executable, "-m", "deploy.secure.router", "--zenoh-config", str(written.routers[router])],
+                    dict(os.environ),
+                    tmp_path / f"{router}.log",
+                )
+            )
             wait_port(int(topology.endpoint_of(router).rsplit(":", 1)[1]))
         yield topology, written
     finally:
@@ -110,7 +124,7 @@ class TestSecureMission:
                 crashed = {name: p.returncode for name, p in procs.items() if name != "simulator" and p.poll() is not None}
         finally:
             codes = {name: stop_group(p) for name, p in procs.items()}
-        logs = {p.stem: p.read_text(errors="replace")[-2000:] for p in tmp_path.glob("*.log")}
+        logs = tail_logs(tmp_path)
         assert code == 0, logs.get("simulator")
         assert crashed == {}, {name: logs.get(name) for name in crashed}
         assert all(c == 0 for c in codes.values()), codes
@@ -119,6 +133,5 @@ class TestSecureMission:
         assert truths and truths[-1].stamp >= DURATION - 1.0
         final = truths[-1].robots[0]
         assert abs(final.x - START[0]) + abs(final.y - START[1]) > 0.3, "robot1 never left its start pose"
-        with (out / "log.csv").open(newline="") as f:
-            rows = list(csv.DictReader(f))
+        rows = read_csv(out / "log.csv")
         assert rows and float(rows[-1]["sim_time"]) >= DURATION - 2.0

@@ -89,13 +89,11 @@ def _sign(
     _key(pair.private_key, out)
     _run(["req", "-new", "-key", str(pair.private_key), "-subj", f"/CN={name}/O=auro", "-out", str(csr)], out)
     ext.write_text(extensions)
-    _run(
-        [
-            "x509", "-req", "-in", str(csr), "-CA", str(ca.certificate), "-CAkey", str(ca.private_key),
-            "-CAcreateserial", "-days", str(days), "-sha256", "-extfile", str(ext), "-out", str(pair.certificate),
-        ],
-        out,
-    )
+    sign = [
+        "x509", "-req", "-in", str(csr), "-CA", str(ca.certificate), "-CAkey", str(ca.private_key),
+        "-CAcreateserial", "-days", str(days), "-sha256", "-extfile", str(ext), "-out", str(pair.certificate),
+    ]  # fmt: skip
+    _run(sign, out)
     csr.unlink()
     ext.unlink()
     return pair
@@ -126,14 +124,12 @@ def make_certs(
     out.chmod(0o700)
     ca = CertPair(out / "ca.pem", out / "ca-key.pem")
     _key(ca.private_key, out)
-    _run(
-        [
-            "req", "-x509", "-new", "-key", str(ca.private_key), "-subj", "/CN=auro test CA/O=auro",
-            "-days", str(days), "-sha256", "-addext", "basicConstraints=critical,CA:TRUE",
-            "-addext", "keyUsage=critical,keyCertSign,cRLSign", "-out", str(ca.certificate),
-        ],
-        out,
-    )
+    self_sign = [
+        "req", "-x509", "-new", "-key", str(ca.private_key), "-subj", "/CN=auro test CA/O=auro",
+        "-days", str(days), "-sha256", "-addext", "basicConstraints=critical,CA:TRUE",
+        "-addext", "keyUsage=critical,keyCertSign,cRLSign", "-out", str(ca.certificate),
+    ]  # fmt: skip
+    _run(self_sign, out)
     server_ext = (
         "basicConstraints=critical,CA:FALSE\nkeyUsage=critical,digitalSignature\n"
         f"extendedKeyUsage=serverAuth,clientAuth\nsubjectAltName={_san(hosts)}\n"
@@ -146,8 +142,9 @@ def make_certs(
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m deploy.secure.certs", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="python -m deploy.secure.certs", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--out", type=Path, required=True, help="directory to write into (created, mode 0700)")
     parser.add_argument("--server", action="append", default=[], help="router certificate name (repeatable)")
     parser.add_argument("--client", action="append", default=[], help="client identity for mutual TLS (repeatable)")

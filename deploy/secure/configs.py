@@ -473,8 +473,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--namespace", default=DEFAULT_NAMESPACE, help="key prefix (default %(default)s)")
     parser.add_argument("--sim-endpoint", default=f"tls/127.0.0.1:{DEFAULT_PORT}", help="sim router as robot hosts reach it")
     parser.add_argument("--sim-listen", help="where the sim router listens (default: --sim-endpoint)")
-    parser.add_argument("--robot-endpoint", action="append", default=[], metavar="ROBOT=tls/HOST:PORT",
-                        help="where a robot host's router listens (default tls/127.0.0.1:7447+i)")
+    parser.add_argument(
+        "--robot-endpoint",
+        action="append",
+        default=[],
+        metavar="ROBOT=tls/HOST:PORT",
+        help="where a robot host's router listens (default tls/127.0.0.1:7447+i)",
+    )
     parser.add_argument("--viewer", action="append", help="read-only identity (repeatable; default viewer)")
     parser.add_argument("--passwords", type=Path, help="user:password file to take passwords from (others are drawn)")
     parser.add_argument("--cert-dir", type=Path, help="certificate directory (default OUT/certs)")
