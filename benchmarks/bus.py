@@ -25,7 +25,7 @@ from pydantic import BaseModel, ConfigDict
 from bus_schema import keys, runtime
 from bus_schema.bus import Bus, Envelope
 from bus_schema.codec import encode
-from bus_schema.messages import LaserScan, Odometry, RandomGoalReply, RandomGoalRequest
+from bus_schema.messages import LaserScan, Message, Odometry, RandomGoalReply, RandomGoalRequest
 from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_from_args
 
 PEER = "bench_peer"
@@ -71,14 +71,15 @@ async def _peer(bus: Bus, stop: asyncio.Event) -> None:
     def counter(key: str) -> None:
         count = counts.setdefault(key, _Count())
 
-        def on(env: Envelope[BaseModel]) -> None:
+        def on(env: Envelope[Message]) -> None:
             now = time.monotonic()
             if count.received == 0:
                 count.first = now
             count.received += 1
             count.last = now
 
-        sub = bus.latest(key, Odometry if key.endswith("odom") else LaserScan)  # type: ignore[arg-type]
+        message_type: type[Message] = Odometry if key.endswith("odom") else LaserScan
+        sub = bus.latest(key, message_type)
         sub.on_update.append(on)
 
     counter(keys.odom("robot1"))
