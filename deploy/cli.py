@@ -227,6 +227,8 @@ def build_summary(
         "sim_seconds": round(sim_seconds, 4),
         "wall_seconds": round(wall, 3),
         "real_time_factor": round(sim_seconds / wall, 4) if wall > 0 else 0.0,
+        # From the first to the last clock tick: excludes the simulator's own start-up.
+        "ticking_real_time_factor": round(monitor.real_time_factor(), 4),
         "startup_seconds": round((result.sim_started or result.ended) - result.started, 3),
         "total_wall_seconds": round(result.ended - result.started, 3),
         "score": monitor.score,
