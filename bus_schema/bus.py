@@ -275,12 +275,14 @@ class Bus:
     # --- publish ----------------------------------------------------------------------------
 
     def publish(self, rel: str, message: BaseModel) -> None:
-        """Publish `message` on `rel` (non-blocking; zenoh drops under congestion)."""
+        """Publish `message` on `rel`. Streams drop under congestion; events that must arrive
+        (`keys.must_arrive`) block briefly instead."""
         if self._closed:
             return
         publisher = self._publishers.get(rel)
         if publisher is None:
-            publisher = self.session.declare_publisher(self.key(rel), encoding=ENCODING)
+            congestion = zenoh.CongestionControl.BLOCK if keys.must_arrive(rel) else zenoh.CongestionControl.DROP
+            publisher = self.session.declare_publisher(self.key(rel), encoding=ENCODING, congestion_control=congestion)
             self._publishers[rel] = publisher
         publisher.put(encode(message))
 

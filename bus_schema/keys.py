@@ -120,6 +120,17 @@ ALL_PLANS = "*/nav/plan"
 ALL_NAV_STATUS = "*/nav/status"
 
 
+# Events that must not be lost under congestion (a dropped item log is a lost log.csv row, a
+# dropped final status strands a controller): their publishers block briefly instead of dropping.
+# Streams (clock, odometry, scans, detections, pose, feedback) keep zenoh's default drop.
+_MUST_ARRIVE_SUFFIXES = ("item_log", "item_holders", "estop", "nav/status", "state", "mission", "pace")
+
+
+def must_arrive(rel: str) -> bool:
+    """True for keys whose publishers use congestion control BLOCK."""
+    return rel.startswith("pace/") or rel.endswith(_MUST_ARRIVE_SUFFIXES)
+
+
 def absolute(relative: str, namespace: str = DEFAULT_NAMESPACE) -> str:
     """The full key expression of a relative key under `namespace`."""
     return f"{namespace}/{relative}"
