@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -108,6 +108,7 @@ class Projection:
     cx: float
     cy: float
     r: float
+    clean: bool = True  # False when an occluder cuts into it
 
     def detection(self) -> Detection:
         return _detection(self.cx, self.cy, self.r, self.colour)
@@ -130,9 +131,9 @@ def project_spheres(
     min_radius: float = MIN_SILHOUETTE_RADIUS,
     clip_border: bool = True,
 ) -> list[Projection]:
-    """Spheres (world centres N x 3, common radius [m]) that image wholly inside the frame
-    without touching its border (unless not `clip_border`) and with a silhouette radius of at
-    least `min_radius` [px], so that they pass the contour test."""
+    """Image discs of spheres (world centres N x 3, common radius [m]) with a silhouette radius
+    of at least `min_radius` [px]. With `clip_border` discs touching the frame's border are
+    left out; without, they are kept (marked not clean) if any part is in the frame."""
     if len(centres) == 0:
         return []
     pc = to_camera(camera, centres)
@@ -160,29 +161,131 @@ def project_spheres(
         # Pinhole projection into render pixel-index coordinates.
         u = W / 2 - F * rim[:, 1] / rim[:, 0] + PIXEL_OFFSET[0]
         v = H / 2 - F * rim[:, 2] / rim[:, 0] + PIXEL_OFFSET[1]
-        if clip_border and (u.min() < 0.5 or v.min() < 0.5 or u.max() > W - 1.5 or v.max() > H - 1.5):
-            continue  # the rendered blob would touch the border
+        if u.max() < 0 or v.max() < 0 or u.min() > W - 1 or v.min() > H - 1:
+            continue  # wholly outside the frame
+        touches = u.min() < 0.5 or v.min() < 0.5 or u.max() > W - 1.5 or v.max() > H - 1.5
+        if clip_border and touches:
+            continue
         (cx, cy), r = cv2.minEnclosingCircle(np.stack([u, v], axis=1).astype(np.float32))
         if r < min_radius:
             continue
-        out.append(Projection(i, colours[i], d, cx, cy, r - CONTOUR_INSET))
+        # A blob touching the border is never reported, but it still merges with its neighbours.
+        out.append(Projection(i, colours[i], d, cx, cy, r - CONTOUR_INSET, clean=not touches))
     return out
 
 
-def resolve_overlaps(projections: Sequence[Projection]) -> list[Detection]:
-    """Drop what the render pipeline could not see cleanly: an item whose disc overlaps a nearer
-    item's is partly hidden (its contour is no longer a circle), and two overlapping discs of
-    one colour merge into one non-convex blob, so both go. Output in colour order like
-    `detect_items`, nearest first within a colour."""
+# Horizontal offsets (fractions of the radius) of the occlusion samples across a sphere. Walls,
+# obstacles and robot bodies have vertical edges in the image, so one row of samples tells how
+# much of the disc is cut off, and from which side.
+OCCLUSION_SAMPLES = np.linspace(-0.9, 0.9, 9)
+
+
+def occlusion_points(
+    camera: tuple[float, float, float, float], centre: npt.NDArray[np.float64], radius: float
+) -> npt.NDArray[np.float64]:
+    """World points across the sphere's horizontal silhouette diameter, from image left to
+    right (the order of OCCLUSION_SAMPLES): ray-test them from the camera for occlusion."""
+    dx, dy = centre[0] - camera[0], centre[1] - camera[1]
+    norm = math.hypot(dx, dy) or 1.0
+    left = np.array([-dy / norm, dx / norm, 0.0])  # horizontal, to the camera's left
+    # Image u grows to the right, so the leftmost image sample is the most-left world point.
+    return np.asarray(centre[None, :] + radius * (-OCCLUSION_SAMPLES)[:, None] * left[None, :], dtype=np.float64)
+
+
+def clip_projection(p: Projection, visible: Sequence[bool]) -> Projection | None:
+    """The disc given which occlusion samples (left to right) can be seen: unchanged when all
+    can, None when none can, otherwise marked not clean. A disc cut by a wall, obstacle or
+    robot edge almost always fails the render pipeline's polygon test (the straight cut and
+    its pixel steps break convexity or leave too few vertices), so it is not reported, but it
+    still spoils any same-colour blob it touches."""
+    flags = list(visible)
+    if all(flags):
+        return p
+    if not any(flags):
+        return None
+    return replace(p, clean=False)
+
+
+def hull_perimeter(r1: float, r2: float, gap: float) -> float:
+    """Perimeter [px] of the convex hull of two overlapping discs (approxPolyDP's tolerance is
+    1 % of the contour's perimeter, which this approximates)."""
+    big, small = max(r1, r2), min(r1, r2)
+    if gap + small <= big:
+        return 2.0 * math.pi * big
+    theta = math.asin(min(1.0, (big - small) / gap))
+    return 2.0 * math.sqrt(max(0.0, gap * gap - (big - small) ** 2)) + big * (math.pi + 2 * theta) + small * (math.pi - 2 * theta)
+
+
+def union_notch(r1: float, r2: float, gap: float) -> float:
+    """How deep [px] the waist of two overlapping discs' union cuts into its convex hull."""
+    big, small = max(r1, r2), min(r1, r2)
+    a = (gap * gap + big * big - small * small) / (2.0 * gap)
+    h = math.sqrt(max(0.0, big * big - a * a))
+    nx = (big - small) / gap
+    return big - (nx * a + math.sqrt(max(0.0, 1.0 - nx * nx)) * h)
+
+
+def _enclose(a: Projection, b: Projection) -> Projection:
+    gap = math.hypot(b.cx - a.cx, b.cy - a.cy)
+    if gap + b.r <= a.r:
+        return a
+    if gap + a.r <= b.r:
+        return Projection(a.index, a.colour, a.depth, b.cx, b.cy, b.r)
+    r = (gap + a.r + b.r) / 2.0
+    ux, uy = (b.cx - a.cx) / gap, (b.cy - a.cy) / gap
+    return Projection(a.index, a.colour, a.depth, a.cx + (r - a.r) * ux, a.cy + (r - a.r) * uy, r)
+
+
+def resolve_overlaps(
+    projections: Sequence[Projection], min_radius: float = MIN_SILHOUETTE_RADIUS - CONTOUR_INSET
+) -> list[Detection]:
+    """What the render pipeline makes of discs that overlap in the image (near to far):
+
+    - a disc wholly behind a nearer one is hidden;
+    - a disc partly behind a nearer one of another colour has a bite out of it and, like a
+      disc cut by an occluder, fails the polygon test;
+    - a same-colour disc merges with the nearer one's blob: if the union's waist is shallower
+      than the tolerance the blob stays convex and is reported once with the enclosing circle
+      of both, otherwise the blob is concave and neither is reported.
+
+    Blobs whose enclosing radius ends under `min_radius` [px] are too small to pass the
+    polygon test. Pass every disc, however small, so that small ones still spoil blobs they
+    touch. Output in colour order like `detect_items`, nearest first within a colour.
+    """
     ordered = sorted(projections, key=lambda p: p.depth)
-    dropped: set[int] = set()
+    blob_of: list[int] = []  # disc -> blob index
+    blobs: list[Projection | None] = []  # None: a concave blob, not reported
     for j, far in enumerate(ordered):
-        for near in ordered[:j]:
-            if math.hypot(far.cx - near.cx, far.cy - near.cy) < far.r + near.r + 1.0:
-                dropped.add(j)
-                if near.colour == far.colour:
-                    dropped.add(ordered.index(near))
-    kept = [p for j, p in enumerate(ordered) if j not in dropped]
+        merge_into: set[int] = set()
+        lost = not far.clean
+        for i, near in enumerate(ordered[:j]):
+            gap = math.hypot(far.cx - near.cx, far.cy - near.cy)
+            if gap >= far.r + near.r + 1.0:
+                continue
+            if gap + far.r <= near.r:
+                lost = True  # hidden behind it
+                continue
+            if near.colour != far.colour:
+                lost = True
+            else:
+                merge_into.add(blob_of[i])
+                g = max(gap, 1e-6)
+                if union_notch(far.r, near.r, g) >= POLY_EPSILON * hull_perimeter(far.r, near.r, g):
+                    blobs[blob_of[i]] = None
+        if merge_into:
+            target = min(merge_into)
+            merged: Projection | None = None if lost else far
+            for b in sorted(merge_into):
+                blob = blobs[b]
+                merged = None if blob is None or merged is None else _enclose(blob, merged)
+                if b != target:
+                    blobs[b] = None
+            blobs[target] = merged
+            blob_of.append(target)
+        else:
+            blob_of.append(len(blobs))
+            blobs.append(None if lost else far)
+    kept = [b for b in blobs if b is not None and b.r >= min_radius]
     rank = {Colour.RED: 0, Colour.GREEN: 1, Colour.BLUE: 2}
     kept.sort(key=lambda p: (rank[p.colour], p.depth))
     return [p.detection() for p in kept]

@@ -231,21 +231,26 @@ class Simulation:
         return self.detect_fast(robot_id)
 
     def detect_fast(self, robot_id: str) -> list[detection.Detection]:
-        """Analytic projection of the visible item spheres, with occlusion by ray tests."""
+        """Analytic projection of the item spheres, clipped where ray tests find them occluded."""
         cam = self.arena.camera_pose(self.robot(robot_id).pose)
         free = self.rules.free_items()
         if not free:
             return []
         centres = np.array([(i.x, i.y, world.ITEM_Z) for i in free], dtype=np.float64)
         colours = [i.colour for i in free]
-        candidates = detection.project_spheres(cam, centres, world.ITEM_DIAMETER / 2, colours)
+        candidates = detection.project_spheres(cam, centres, world.ITEM_DIAMETER / 2, colours, min_radius=1.0, clip_border=False)
         if not candidates:
             return []
-        origin = np.array(cam[:3], dtype=np.float64)
-        ends = np.array([centres[c.index] for c in candidates])
-        starts = np.repeat(origin[None, :], len(candidates), axis=0)
-        fractions = self.arena.ray_fractions(starts, ends)
-        visible = [c for c, f in zip(candidates, fractions, strict=True) if f >= 1.0 - 1e-6]
+        radius = world.ITEM_DIAMETER / 2
+        ends = np.concatenate([detection.occlusion_points(cam, centres[c.index], radius) for c in candidates])
+        starts = np.repeat(np.array([cam[:3]], dtype=np.float64), len(ends), axis=0)
+        clear = self.arena.ray_fractions(starts, ends) >= 1.0 - 1e-6
+        k = len(detection.OCCLUSION_SAMPLES)
+        visible = []
+        for n, c in enumerate(candidates):
+            clipped = detection.clip_projection(c, clear[n * k : (n + 1) * k].tolist())
+            if clipped is not None:
+                visible.append(clipped)
         return detection.resolve_overlaps(visible)
 
     def render(self, robot_id: str) -> npt.NDArray[np.uint8]:
