@@ -1,0 +1,261 @@
+"""NavigateToPose end to end: the real simulator, pose and nav_planner processes on the real router,
+judged by the simulator's ground truth (which robot logic never reads)."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import subprocess
+import sys
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+
+from bus_schema import keys, world
+from bus_schema.bus import Bus, Envelope, QueryError
+from bus_schema.messages import (
+    EStop,
+    NavCancel,
+    NavCancelResponse,
+    NavFeedback,
+    NavGoal,
+    NavGoalResponse,
+    NavPlan,
+    NavReason,
+    NavState,
+    NavStatus,
+    RobotPose,
+    SimTruth,
+)
+from conftest import ROOT, settle, stop_group
+
+
+@dataclass
+class Watch:
+    """Ground-truth bookkeeping per robot: closest approach, contacts, pose error."""
+
+    min_clearance: float = math.inf
+    collisions: int = 0
+    max_pos_error: float = 0.0
+    max_yaw_error: float = 0.0
+    compared: int = 0
+    truths: dict[float, tuple[float, float, float]] = field(default_factory=dict)  # awaiting their pose
+    poses: dict[float, RobotPose] = field(default_factory=dict)  # awaiting their truth
+    order: deque[float] = field(default_factory=deque)
+    pose_order: deque[float] = field(default_factory=deque)
+
+    def compare(self, est: RobotPose, truth: tuple[float, float, float]) -> None:
+        self.compared += 1
+        self.max_pos_error = max(self.max_pos_error, math.hypot(est.x - truth[0], est.y - truth[1]))
+        self.max_yaw_error = max(self.max_yaw_error, abs(math.remainder(est.yaw - truth[2], 2 * math.pi)))
+
+
+class Stack:
+    """Simulator + pose + nav_planner for a fleet, started in their own process groups."""
+
+    def __init__(self, bus: Bus, env: dict[str, str], logs: Path, robots: int) -> None:
+        self.bus = bus
+        self.env = env
+        self.logs = logs
+        self.robots = robots
+        self.ids = world.robot_ids(robots)
+        self.procs: list[subprocess.Popen[bytes]] = []
+        self.watch = {r: Watch() for r in self.ids}
+        self.truth = bus.latest(keys.SIM_TRUTH, SimTruth)
+        self.truth.on_update.append(self._on_truth)
+        self.status = {r: bus.reliable(keys.nav_status(r), NavStatus) for r in self.ids}
+        self.feedback = {r: bus.reliable(keys.nav_feedback(r), NavFeedback) for r in self.ids}
+        self.plans = {r: bus.latest(keys.nav_plan(r), NavPlan) for r in self.ids}
+        self.pose = {r: bus.latest(keys.pose(r), RobotPose) for r in self.ids}
+        for r in self.ids:
+            self.pose[r].on_update.append(self._pose_recorder(r))
+
+    def _pose_recorder(self, robot: str):  # type: ignore[no-untyped-def]
+        def record(env: Envelope[RobotPose]) -> None:
+            w = self.watch[robot]
+            truth = w.truths.pop(env.msg.stamp, None)  # either may arrive first
+            if truth is not None:
+                w.compare(env.msg, truth)
+                return
+            w.poses[env.msg.stamp] = env.msg
+            w.pose_order.append(env.msg.stamp)
+            while len(w.pose_order) > 250:
+                w.poses.pop(w.pose_order.popleft(), None)
+
+        return record
+
+    def _on_truth(self, env: Envelope[SimTruth]) -> None:
+        for r in env.msg.robots:
+            w = self.watch[r.robot_id]
+            w.min_clearance = min(w.min_clearance, r.min_clearance)
+            w.collisions += int(r.in_collision)
+            est = w.poses.pop(env.msg.stamp, None)
+            if est is not None:
+                w.compare(est, (r.x, r.y, r.yaw))
+                continue
+            w.truths[env.msg.stamp] = (r.x, r.y, r.yaw)
+            w.order.append(env.msg.stamp)
+            while len(w.order) > 50:
+                w.truths.pop(w.order.popleft(), None)
+
+    def spawn(self, name: str, *args: str) -> None:
+        log = (self.logs / f"{name}.log").open("wb")
+        self.procs.append(
+            subprocess.Popen([sys.executable, "-m", *args], cwd=ROOT, env=self.env, start_new_session=True, stdout=log, stderr=log)
+        )
+
+    async def start(self, *sim_args: str, duration: float = 900.0) -> None:
+        n = str(self.robots)
+        alive = self.bus.alive(keys.ALL_ALIVE)
+        for r in self.ids:
+            self.spawn(f"pose-{r}", "services.pose", "--robot", r, "--robots", n)
+            self.spawn(f"nav-{r}", "services.nav_planner", "--robot", r, "--robots", n)
+        wanted = {keys.alive(f"{s}-{r}") for r in self.ids for s in ("pose", "nav_planner")}
+        await alive.wait_for(lambda tokens: wanted <= tokens, 60)
+        await settle()
+        self.spawn("simulator", "simulator", "--robots", n, "--seed", "3", "--duration", str(duration), "--speed", "max",
+                   "--await-participants", n, *sim_args)  # fmt: skip
+        for r in self.ids:
+            await self.pose[r].first(60)
+
+    def stop(self) -> list[int]:
+        codes = [stop_group(p) for p in reversed(self.procs)]
+        return codes
+
+    async def goal(self, robot: str, goal: NavGoal) -> NavGoalResponse:
+        return await self.bus.query(keys.nav_goal(robot), goal, NavGoalResponse, timeout=5.0)
+
+    async def final(self, robot: str, goal_id: str, timeout: float = 60.0) -> NavStatus:
+        """The first non-ACTIVE status of `goal_id`."""
+        loop = asyncio.get_running_loop()
+        end = loop.time() + timeout
+        while True:
+            env = await self.status[robot].recv(max(0.1, end - loop.time()))
+            if env.msg.goal_id == goal_id and env.msg.state is not NavState.ACTIVE:
+                return env.msg
+
+    async def truth_after(self, stamp: float, timeout: float = 30.0) -> SimTruth:
+        """The first ground truth at or after sim time `stamp`."""
+        while True:
+            msg = await self.truth.next(timeout)
+            if msg.stamp >= stamp:
+                return msg
+
+    def robot_truth(self, truth: SimTruth, robot: str) -> tuple[float, float, float]:
+        r = next(r for r in truth.robots if r.robot_id == robot)
+        return r.x, r.y, r.yaw
+
+
+@pytest.fixture
+async def stack_factory(bus: Bus, proc_env: dict[str, str], tmp_path: Path):  # type: ignore[no-untyped-def]
+    stacks: list[Stack] = []
+
+    def make(robots: int = 1) -> Stack:
+        stack = Stack(bus, proc_env, tmp_path, robots)
+        stacks.append(stack)
+        return stack
+
+    yield make
+    for stack in stacks:
+        for robot, w in stack.watch.items():  # figures for the report (shown with -s)
+            print(f"[nav-figures] {robot}: closest approach {w.min_clearance:.3f} m, contacts {w.collisions}, "
+                  f"max pose error {w.max_pos_error:.3f} m / {math.degrees(w.max_yaw_error):.2f} deg over {w.compared} samples")
+        codes = stack.stop()
+        assert all(c in (0, -15) for c in codes), codes
+
+
+class TestNavigateToPose:
+    async def test_round_trip_to_the_far_corner_without_touching(self, stack_factory) -> None:  # type: ignore[no-untyped-def]
+        """Home -> (2, 2) around the obstacles -> home facing +x: both succeed within tolerance, with
+        feedback at >= 2 Hz and a published plan, and the body never touches anything."""
+        stack: Stack = stack_factory(1)
+        await stack.start()
+        robot = "robot1"
+        for goal_id, (x, y, yaw) in (("out", (2.0, 2.0, None)), ("back", (-3.5, 0.0, 0.0))):
+            reply = await stack.goal(robot, NavGoal(goal_id=goal_id, x=x, y=y, yaw=yaw, xy_tolerance=0.1, yaw_tolerance=0.15))
+            assert reply.accepted
+            final = await stack.final(robot, goal_id)
+            assert (final.state, final.reason) == (NavState.SUCCEEDED, NavReason.NONE), final
+            tx, ty, tyaw = stack.robot_truth(await stack.truth_after(final.stamp + 0.2), robot)
+            assert math.hypot(tx - x, ty - y) < 0.1
+            if yaw is not None:
+                assert abs(math.remainder(tyaw - yaw, 2 * math.pi)) < 0.15
+            plan = stack.plans[robot].value
+            assert plan is not None and plan.goal_id == goal_id and len(plan.points) > 20
+        stamps = []
+        while (env := stack.feedback[robot].get_nowait()) is not None:
+            stamps.append(env.msg.stamp)
+        assert len(stamps) >= 2 * final.stamp * 0.9
+        w = stack.watch[robot]
+        assert w.collisions == 0 and w.min_clearance > 0.05
+        assert w.compared > 100 and w.max_pos_error < 0.05
+
+    async def test_estop_holds_the_goal_and_cancel_stops_the_robot(self, stack_factory, bus: Bus) -> None:  # type: ignore[no-untyped-def]
+        """E-stop freezes the robot with its goal still active; released it drives on; cancel stops it."""
+        stack: Stack = stack_factory(1)
+        await stack.start()
+        robot = "robot1"
+        assert (await stack.goal(robot, NavGoal(goal_id="far", x=2.0, y=-2.0))).accepted
+        fb = await stack.feedback[robot].recv(30)
+        while fb.msg.navigation_time < 3.0:
+            fb = await stack.feedback[robot].recv(30)
+        bus.publish(keys.ESTOP, EStop(stamp=fb.msg.stamp, engaged=True, source="test"))
+        held = await stack.truth_after(fb.msg.stamp + 1.0)
+        later = await stack.truth_after(held.stamp + 3.0)
+        assert math.dist(stack.robot_truth(held, robot)[:2], stack.robot_truth(later, robot)[:2]) < 0.005
+        assert stack.status[robot].get_nowait() is not None  # ACTIVE, nothing after it
+        assert stack.status[robot].get_nowait() is None
+        bus.publish(keys.ESTOP, EStop(stamp=later.stamp, engaged=False, source="test"))
+        moving = await stack.truth_after(later.stamp + 2.0)
+        assert math.dist(stack.robot_truth(moving, robot)[:2], stack.robot_truth(later, robot)[:2]) > 0.2
+        reply = await bus.query(keys.nav_cancel(robot), NavCancel(goal_id=None), NavCancelResponse)
+        assert reply.canceled and reply.goal_id == "far"
+        final = await stack.final(robot, "far", 10)
+        assert (final.state, final.reason) == (NavState.CANCELED, NavReason.CANCELED)
+        a = await stack.truth_after(final.stamp + 0.2)
+        b = await stack.truth_after(a.stamp + 2.0)
+        assert math.dist(stack.robot_truth(a, robot)[:2], stack.robot_truth(b, robot)[:2]) < 0.005
+        assert stack.watch[robot].collisions == 0
+
+    async def test_bad_and_unreachable_goals_end_with_the_right_code(self, stack_factory, bus: Bus) -> None:  # type: ignore[no-untyped-def]
+        """Off the map and malformed goals are refused; goals in an obstacle or behind a wall abort
+        GOAL_OCCUPIED; a new goal preempts the old one."""
+        stack: Stack = stack_factory(1)
+        await stack.start()
+        robot = "robot1"
+        off = await stack.goal(robot, NavGoal(goal_id="off", x=9.0, y=0.0))
+        assert not off.accepted and "outside the map" in off.reason
+        with pytest.raises(QueryError) as err:
+            await bus.query(keys.nav_goal(robot), NavCancel(goal_id="x"), NavGoalResponse)
+        assert err.value.code == "BAD_REQUEST"
+        for goal_id, x, y in (("cylinder", 1.0, 1.0), ("behind_wall", -4.2, 0.0)):
+            assert (await stack.goal(robot, NavGoal(goal_id=goal_id, x=x, y=y, xy_tolerance=0.05))).accepted
+            final = await stack.final(robot, goal_id, 10)
+            assert (final.state, final.reason) == (NavState.ABORTED, NavReason.GOAL_OCCUPIED), final
+        assert (await stack.goal(robot, NavGoal(goal_id="first", x=0.0, y=0.0))).accepted
+        assert (await stack.goal(robot, NavGoal(goal_id="second", x=-3.5, y=0.5))).accepted
+        final = await stack.final(robot, "first", 10)
+        assert (final.state, final.reason) == (NavState.CANCELED, NavReason.PREEMPTED)
+        final = await stack.final(robot, "second", 30)
+        assert final.state is NavState.SUCCEEDED
+
+
+class TestFleet:
+    @pytest.mark.slow
+    async def test_two_robots_on_crossing_paths_both_arrive_without_touching(self, stack_factory) -> None:  # type: ignore[no-untyped-def]
+        """robot1 heads for the far low corner and robot2 for the far high one, their routes crossing in
+        front of home: both arrive and neither touches the other or anything else."""
+        stack: Stack = stack_factory(2)
+        await stack.start()
+        goals = {"robot1": (-1.5, -2.0), "robot2": (-1.5, 2.0)}
+        for robot, (x, y) in goals.items():
+            assert (await stack.goal(robot, NavGoal(goal_id=f"cross-{robot}", x=x, y=y, xy_tolerance=0.1))).accepted
+        finals = await asyncio.gather(*(stack.final(robot, f"cross-{robot}", 90) for robot in goals))
+        assert all(f.state is NavState.SUCCEEDED for f in finals), finals
+        truth = await stack.truth_after(max(f.stamp for f in finals) + 0.2)
+        for robot, goal in goals.items():
+            assert math.dist(stack.robot_truth(truth, robot)[:2], goal) < 0.1
+            assert stack.watch[robot].collisions == 0, robot
+            assert stack.watch[robot].min_clearance > 0.02, robot
