@@ -12,9 +12,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
+from conftest import ROOT, settle, stop_group
 
 from bus_schema import keys, world
 from bus_schema.bus import Bus, Envelope, QueryError
+from bus_schema.messages import Clock as ClockMsg
 from bus_schema.messages import (
     EStop,
     NavCancel,
@@ -28,8 +30,8 @@ from bus_schema.messages import (
     NavStatus,
     RobotPose,
     SimTruth,
+    Twist,
 )
-from conftest import ROOT, settle, stop_group
 
 
 @dataclass
@@ -50,6 +52,12 @@ class Watch:
         self.compared += 1
         self.max_pos_error = max(self.max_pos_error, math.hypot(est.x - truth[0], est.y - truth[1]))
         self.max_yaw_error = max(self.max_yaw_error, abs(math.remainder(est.yaw - truth[2], 2 * math.pi)))
+
+
+def spawn(args: list[str], env: dict[str, str], log: Path) -> subprocess.Popen[bytes]:
+    """Start `python -m args` in its own process group, output to `log`."""
+    out = log.open("wb")
+    return subprocess.Popen([sys.executable, "-m", *args], cwd=ROOT, env=env, start_new_session=True, stdout=out, stderr=out)
 
 
 class Stack:
@@ -101,10 +109,7 @@ class Stack:
                 w.truths.pop(w.order.popleft(), None)
 
     def spawn(self, name: str, *args: str) -> None:
-        log = (self.logs / f"{name}.log").open("wb")
-        self.procs.append(
-            subprocess.Popen([sys.executable, "-m", *args], cwd=ROOT, env=self.env, start_new_session=True, stdout=log, stderr=log)
-        )
+        self.procs.append(spawn(list(args), self.env, self.logs / f"{name}.log"))
 
     async def start(self, *sim_args: str, duration: float = 900.0) -> None:
         n = str(self.robots)
@@ -121,8 +126,7 @@ class Stack:
             await self.pose[r].first(60)
 
     def stop(self) -> list[int]:
-        codes = [stop_group(p) for p in reversed(self.procs)]
-        return codes
+        return [stop_group(p) for p in reversed(self.procs)]
 
     async def goal(self, robot: str, goal: NavGoal) -> NavGoalResponse:
         return await self.bus.query(keys.nav_goal(robot), goal, NavGoalResponse, timeout=5.0)
@@ -240,6 +244,40 @@ class TestNavigateToPose:
         assert (final.state, final.reason) == (NavState.CANCELED, NavReason.PREEMPTED)
         final = await stack.final(robot, "second", 30)
         assert final.state is NavState.SUCCEEDED
+
+
+class TestNavPlannerAlone:
+    async def test_idles_with_zero_twists_on_sim_time_and_aborts_no_pose(
+        self, bus: Bus, proc_env: dict[str, str], tmp_path: Path
+    ) -> None:
+        """Driven by a hand-made clock: zero twists stamped with sim time at 20 Hz while idle; a goal
+        without any pose keeps the robot still and aborts NO_POSE after 5 s of sim time."""
+        proc = spawn(["services.nav_planner", "--robot", "robot1", "--robots", "1"], proc_env, tmp_path / "nav.log")
+        try:
+            alive = bus.alive(keys.ALL_ALIVE)
+            await alive.wait_for(lambda t: keys.alive("nav_planner-robot1") in t, 30)
+            twists = bus.reliable(keys.cmd_vel("robot1"), Twist)
+            status = bus.reliable(keys.nav_status("robot1"), NavStatus)
+            await settle()
+            t = 0.0
+            bus.publish(keys.CLOCK, ClockMsg(stamp=t))
+            first = (await twists.recv(10)).msg
+            assert (first.linear_x, first.angular_z) == (0.0, 0.0)
+            reply = await bus.query(keys.nav_goal("robot1"), NavGoal(goal_id="blind", x=0.0, y=0.0), NavGoalResponse)
+            assert reply.accepted
+            final = None
+            while final is None and t < 8.0:
+                t = round(t + 0.05, 3)
+                bus.publish(keys.CLOCK, ClockMsg(stamp=t))
+                tw = (await twists.recv(10)).msg
+                assert (tw.linear_x, tw.angular_z) == (0.0, 0.0) and tw.stamp <= t
+                while (env := status.get_nowait()) is not None:
+                    if env.msg.state is not NavState.ACTIVE:
+                        final = env.msg
+            assert final is not None and (final.state, final.reason) == (NavState.ABORTED, NavReason.NO_POSE)
+            assert 5.0 <= final.stamp <= 6.0
+        finally:
+            assert stop_group(proc) == 0
 
 
 class TestFleet:

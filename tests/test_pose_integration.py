@@ -11,17 +11,12 @@ from pathlib import Path
 
 import pytest
 from conftest import ROOT, settle, stop_group
-from test_nav_integration import Stack
+from test_nav_integration import Stack, spawn
 
 from bus_schema import keys, world
 from bus_schema.bus import Bus, Envelope
 from bus_schema.messages import NavGoal, NavState, Odometry, RobotPose, SimTruth
 from services.nav.geometry import compose
-
-
-def spawn(args: list[str], env: dict[str, str], log: Path) -> subprocess.Popen[bytes]:
-    out = log.open("wb")
-    return subprocess.Popen([sys.executable, "-m", *args], cwd=ROOT, env=env, start_new_session=True, stdout=out, stderr=out)
 
 
 class TestPoseService:
@@ -38,8 +33,9 @@ class TestPoseService:
             await settle()
             bus.put_raw(keys.odom("robot2"), b'{"stamp": "nan"')
             bus.put_raw(keys.odom("robot2"), b'{"stamp": 1.0, "x": 1e9, "y": 0, "yaw": 0, "linear_x": 0, "angular_z": 0}')
-            for i, odom in enumerate([(0.0, 0.0, 0.0), (1.0, 0.5, math.pi / 2)]):
-                bus.publish(keys.odom("robot2"), Odometry(stamp=0.02 * (i + 1), x=odom[0], y=odom[1], yaw=odom[2], linear_x=0.0, angular_z=0.0))
+            for i, (x, y, yaw) in enumerate([(0.0, 0.0, 0.0), (1.0, 0.5, math.pi / 2)]):
+                msg = Odometry(stamp=0.02 * (i + 1), x=x, y=y, yaw=yaw, linear_x=0.0, angular_z=0.0)
+                bus.publish(keys.odom("robot2"), msg)
             first = (await poses.recv(10)).msg
             second = (await poses.recv(10)).msg
             assert (first.stamp, first.x, first.y, first.yaw) == pytest.approx((0.02, -3.5, -1.0, 0.0))
@@ -52,7 +48,8 @@ class TestPoseService:
     def test_refuses_bad_arguments(self, proc_env: dict[str, str]) -> None:
         """A robot outside the fleet or an unparsable initial pose exits 2 with a reason."""
         for args in (["--robot", "robot3", "--robots", "2"], ["--robot", "robot1", "--initial-pose", "1,nan,0"]):
-            done = subprocess.run([sys.executable, "-m", "services.pose", *args], cwd=ROOT, env=proc_env, capture_output=True, timeout=60)
+            cmd = [sys.executable, "-m", "services.pose", *args]
+            done = subprocess.run(cmd, check=False, cwd=ROOT, env=proc_env, capture_output=True, timeout=60)
             assert done.returncode == 2
             assert b"--robot" in done.stderr or b"--initial-pose" in done.stderr
 
