@@ -119,6 +119,16 @@ ALL_CAMERAS = "*/camera"
 ALL_PLANS = "*/nav/plan"
 ALL_NAV_STATUS = "*/nav/status"
 
+# Fleet strategy: the shared world model and the robots' claims.
+WORLD_ITEMS = "world/items"
+WORLD_COVERAGE = "world/coverage"
+ALL_FLEET_STATES = "*/fleet/state"
+
+
+def fleet_state(robot: str) -> str:
+    """A fleet controller's FleetState (intent and claims); ends in `state`, so it must arrive."""
+    return f"{_chunk(robot, 'robot')}/fleet/state"
+
 
 # Events that must not be lost under congestion (a dropped item log is a lost log.csv row, a
 # dropped final status strands a controller): their publishers block briefly instead of dropping.
@@ -148,8 +158,9 @@ def _validate() -> None:
         SVC_RANDOM_GOAL, pace("controller-robot1"), alive("nav_planner-robot1"),
         alive_pace("nav_planner-robot1"), ALL, ALL_ALIVE, ALL_PACE, ALL_PACE_ALIVE, ALL_POSES,
         ALL_STATES, ALL_SCANS, ALL_ITEMS, ALL_CAMERAS, ALL_PLANS, ALL_NAV_STATUS,
+        WORLD_ITEMS, WORLD_COVERAGE, ALL_FLEET_STATES,
     ]  # fmt: skip
-    for fn in (cmd_vel, odom, scan, items, camera, pose, state, nav_goal, nav_cancel, nav_feedback, nav_status, nav_plan):
+    for fn in (cmd_vel, odom, scan, items, camera, pose, state, nav_goal, nav_cancel, nav_feedback, nav_status, nav_plan, fleet_state):
         examples.append(fn("robot1"))
     for key in examples:
         zenoh.KeyExpr(absolute(key))

@@ -315,3 +315,61 @@ class MissionInfo(Message):
     duration: Finite = Field(gt=0.0, description="mission length [sim s]")
     obstacles: bool
     camera: str
+
+
+# --- fleet: shared world model and claims (the `fleet` strategy) ------------------------------
+
+
+class WorldItem(Message):
+    """One fused item track of the shared world model."""
+
+    item_id: int = Field(ge=0, description="track id, unique within one world model run")
+    colour: Colour
+    value: int = Field(ge=0, le=1000)
+    x: Coord = Field(description="map-frame estimate [m]")
+    y: Coord = Field(description="map-frame estimate [m]")
+    sigma: Finite = Field(ge=0.0, le=10.0, description="1-sigma position uncertainty, larger principal axis [m]")
+    observations: int = Field(ge=0, description="detections fused into the track")
+    last_seen: Stamp = Field(description="sim time of the newest detection (of the prediction, when predicted) [s]")
+    cluster_x: Coord = Field(description="centre of the cluster the item belongs to (respawns in) [m]")
+    cluster_y: Coord = Field(description="[m]")
+    predicted: bool = Field(False, description="a respawn predicted from a delivery, not yet seen")
+    claimed_by: RobotId | None = Field(None, description="robot granted this item, if any")
+
+
+class WorldItems(Message):
+    """The fused map of free items from every robot's detections (world_model -> controllers)."""
+
+    stamp: Stamp
+    items: list[WorldItem] = Field(max_length=512)
+
+
+class WorldCoverage(Message):
+    """When each cell of a coarse arena grid was last seen by any camera (exploration)."""
+
+    stamp: Stamp
+    origin_x: Coord = Field(description="lower-left corner of cell (0, 0) [m]")
+    origin_y: Coord = Field(description="[m]")
+    resolution: Finite = Field(gt=0.0, le=5.0, description="cell size [m]")
+    width: int = Field(gt=0, le=200, description="cells along x")
+    height: int = Field(gt=0, le=200, description="cells along y")
+    age: list[Annotated[int, Field(ge=0, le=65535)]] = Field(
+        max_length=40000, description="row-major (row 0 at low y), whole sim seconds since last seen, capped"
+    )
+
+
+class FleetState(Message):
+    """A fleet controller's intent and claims (controller -> world_model and peers)."""
+
+    stamp: Stamp
+    robot_id: RobotId
+    want: list[Annotated[int, Field(ge=0)]] = Field(
+        default_factory=list, max_length=4, description="track ids requested, in pursuit order"
+    )
+    claimed: list[Annotated[int, Field(ge=0)]] = Field(
+        default_factory=list, max_length=4, description="track ids granted to this robot and being pursued"
+    )
+    task: str = Field("", max_length=32, description="what the robot is doing, e.g. PICKUP, UPGRADE, HOME, EXPLORE")
+    goal_x: Coord | None = Field(None, description="current navigation goal [m]")
+    goal_y: Coord | None = None
+    holding: Colour | None = None
