@@ -46,7 +46,7 @@ from services.nav.odom_buffer import OdomBuffer
 log = logging.getLogger("auro.nav_planner")
 
 CONTROL_PERIOD = 0.05  # [sim s], Nav2's 20 Hz controller
-POSE_MAX_AGE = 2.0  # a map pose older than this no longer fixes map -> odom [sim s]
+POSE_MAX_AGE = 5.0  # a map pose older than this no longer fixes map -> odom (odometry bridges the gap) [sim s]
 
 
 @dataclass(frozen=True)
