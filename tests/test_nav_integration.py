@@ -75,7 +75,7 @@ class Stack:
         self.truth.on_update.append(self._on_truth)
         self.status = {r: bus.reliable(keys.nav_status(r), NavStatus) for r in self.ids}
         self.feedback = {r: bus.reliable(keys.nav_feedback(r), NavFeedback) for r in self.ids}
-        self.plans = {r: bus.latest(keys.nav_plan(r), NavPlan) for r in self.ids}
+        self.plans = {r: bus.reliable(keys.nav_plan(r), NavPlan) for r in self.ids}
         self.pose = {r: bus.latest(keys.pose(r), RobotPose) for r in self.ids}
         for r in self.ids:
             self.pose[r].on_update.append(self._pose_recorder(r))
@@ -186,8 +186,11 @@ class TestNavigateToPose:
             assert math.hypot(tx - x, ty - y) < 0.1
             if yaw is not None:
                 assert abs(math.remainder(tyaw - yaw, 2 * math.pi)) < 0.15
-            plan = stack.plans[robot].value
-            assert plan is not None and plan.goal_id == goal_id and len(plan.points) > 20
+            plans = []
+            while (env := stack.plans[robot].get_nowait()) is not None:
+                plans.append(env.msg)
+            assert plans and all(p.goal_id == goal_id for p in plans)
+            assert len(plans[0].points) > 20 and plans[-1].points[-1] == pytest.approx((x, y), abs=0.01)
         stamps = []
         while (env := stack.feedback[robot].get_nowait()) is not None:
             stamps.append(env.msg.stamp)
