@@ -370,10 +370,17 @@ def cmd_map(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
 # --- entry point ---------------------------------------------------------------------------
 
+def _register_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    from deploy import bench  # noqa: PLC0415  (lazy: `auro up` never depends on the benchmarks)
+
+    bench.add_parser(sub)
+
+
 COMMANDS: list[Callable[[argparse._SubParsersAction[argparse.ArgumentParser]], None]] = [
     _register_up,
     _register_estop,
     _register_map,
+    _register_bench,
 ]
 
 

@@ -1,0 +1,200 @@
+"""`auro bench mission`: every (strategy, fleet size, run) on paired seeds, then the table and the
+report's score-vs-time figure; `auro bench report DIR` rebuilds both from the run folders."""
+
+# ruff: noqa: T201  (a command's results are its printed output, as in deploy/cli.py)
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import os
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from deploy.bench import args as a
+from deploy.bench import launch, plot, results
+from deploy.bench.launch import MissionSpec
+from deploy.bench.results import ORACLE, run_name
+from deploy.cli import writable_dir_problem
+from services.controller.strategy import available_strategies
+
+log = logging.getLogger("auro.bench")
+
+DEFAULT_SEED_BASE = 100
+
+
+def default_seeds(runs: int, base: int = DEFAULT_SEED_BASE) -> list[int]:
+    """The seeds of `runs` runs: base, base + 1, ... The same list serves every strategy and
+    fleet size, so every comparison is paired on identical item layouts."""
+    return [base + i for i in range(runs)]
+
+
+def resolve_seeds(runs: int | None, seeds: list[int] | None) -> list[int]:
+    """The seed list from --runs / --seeds; raises ValueError when they disagree."""
+    if seeds is None:
+        return default_seeds(runs if runs is not None else 5)
+    if runs is not None and runs != len(seeds):
+        raise ValueError(f"--runs {runs} but --seeds lists {len(seeds)} seed(s); give one seed per run or drop --runs")
+    return seeds
+
+
+def plan(
+    strategies: Sequence[str],
+    robots: Sequence[int],
+    seeds: Sequence[int],
+    duration: float,
+    out: Path,
+    *,
+    speed: str = "max",
+    camera: str = "fast",
+) -> list[MissionSpec]:
+    """Every configuration's missions, the slowest first (more robots) so parallel jobs finish
+    together; each under OUT/runs/<strategy>-r<N>-s<seed>/."""
+    return [
+        MissionSpec(run_name(s, n, seed), out / "runs" / run_name(s, n, seed), n, seed, duration, s, speed, camera)
+        for n in sorted(robots, reverse=True)
+        for seed in seeds
+        for s in strategies
+    ]
+
+
+def reusable(spec: MissionSpec) -> bool:
+    """A completed run of exactly this configuration already sits in the spec's folder."""
+    try:
+        s = json.loads((spec.out / "summary.json").read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError):
+        return False
+    return bool(
+        s.get("exit_code") == 0
+        and s.get("robots") == spec.robots
+        and s.get("seed") == spec.seed
+        and s.get("duration") == spec.duration
+        and s.get("strategy") == spec.strategy
+        and s.get("speed") == spec.speed
+        and s.get("camera") == spec.camera
+    )
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "mission",
+        help="score per strategy and fleet size over paired seeds: table.csv, table.md, score_vs_time.png",
+        description="Run every (strategy, robots, run) mission on the same seeds and tabulate and plot the scores.",
+    )
+    p.add_argument("--robots", type=a.robot_list, default=[1, 2], help="fleet sizes, e.g. 1,2,3 (default 1,2)")
+    p.add_argument("--runs", type=a.count(1, 1000), default=None, help="runs per configuration (default 5, or one per --seeds)")
+    p.add_argument("--seeds", type=a.seed_list, default=None, help=f"explicit seeds (default {DEFAULT_SEED_BASE}, 101, ...)")
+    p.add_argument("--duration", type=a.positive_seconds, default=300.0, help="mission length [sim s] (default %(default)g)")
+    p.add_argument("--strategy", type=a.word_list, default=["seed"], help="strategies, e.g. seed,oracle (default seed)")
+    p.add_argument("--jobs", type=a.count(1, 64), default=1, help="missions at once (default %(default)s)")
+    p.add_argument("--speed", type=a.speed, default="max", help="target real-time factor, or max (default %(default)s)")
+    p.add_argument("--camera", choices=a.CAMERAS, default="fast", help="camera mode (default %(default)s)")
+    p.add_argument("--out", type=Path, default=Path("out/bench"), help="output folder (default %(default)s)")
+    p.add_argument("--resume", action="store_true", help="keep completed runs of the same configuration found in OUT/runs")
+    p.add_argument("--dry-run", action="store_true", help="print the missions that would run, run nothing")
+    p.set_defaults(func=cmd_mission, subparser=p)
+
+    r = sub.add_parser("report", help="rebuild table.csv, table.md and score_vs_time.png from OUT/runs")
+    r.add_argument("out", type=Path, help="a bench mission output folder")
+    r.set_defaults(func=cmd_report, subparser=r)
+
+
+def _check(args: argparse.Namespace, parser: argparse.ArgumentParser) -> list[int]:
+    installed = available_strategies()
+    for name in args.strategy:
+        if name not in installed:
+            parser.error(f"--strategy: {name!r} is not an installed strategy; installed: {', '.join(installed)}")
+    try:
+        seeds = resolve_seeds(args.runs, args.seeds)
+    except ValueError as exc:
+        parser.error(str(exc))
+    cores = os.cpu_count() or 1
+    if args.jobs > 2 * cores:
+        parser.error(f"--jobs {args.jobs}: more than twice the {cores} core(s); missions would only slow each other down")
+    problem = writable_dir_problem(args.out.expanduser())
+    if problem:
+        parser.error(f"--out: {problem}")
+    return seeds
+
+
+def summarise(out: Path, specs: Sequence[MissionSpec], duration: float | None) -> tuple[list[results.Row], list[str]]:
+    """Aggregate the planned run folders (others in OUT/runs are ignored); write the tables and the figure."""
+    runs: list[results.Run] = []
+    problems: list[str] = []
+    for spec in specs:
+        try:
+            runs.append(results.load_run(spec.out))
+        except results.RunError as exc:
+            problems.append(str(exc))
+    rows = results.aggregate(runs)
+    results.write_tables(rows, out, duration)
+    plot.score_vs_time(runs, rows, out / "score_vs_time.png")
+    return rows, problems
+
+
+def cmd_mission(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    seeds = _check(args, parser)
+    out = args.out.expanduser().resolve()
+    specs = plan(args.strategy, args.robots, seeds, args.duration, out, speed=args.speed, camera=args.camera)
+    if ORACLE in args.strategy:
+        print("WARNING: strategy 'oracle' reads ground truth (sim/truth): a benchmark bound, not robot logic", file=sys.stderr)
+    todo = [s for s in specs if not (args.resume and reusable(s))]
+    print(
+        f"bench mission: {len(specs)} mission(s) = {len(args.strategy)} strategy(ies) x {len(args.robots)} fleet size(s) x "
+        f"{len(seeds)} seed(s) {seeds}, {args.duration:g} sim s each, {args.jobs} at once -> {out}"
+        + (f"; {len(specs) - len(todo)} reused" if len(todo) < len(specs) else "")
+    )
+    if args.dry_run:
+        for spec in todo:
+            print(" ".join(spec.argv(0)).replace("--port 0", "--port <free>"))
+        return 0
+    started = time.monotonic()
+    try:
+        outcomes = asyncio.run(launch.run_all(todo, args.jobs, launch.make_display(len(todo))))
+    except asyncio.CancelledError:
+        print("bench mission: interrupted; every mission it started was stopped", file=sys.stderr)
+        return 130
+    wall = time.monotonic() - started
+    rows, problems = summarise(out, specs, args.duration)
+    meta = {
+        "command": sys.argv,
+        "strategies": args.strategy,
+        "robots": args.robots,
+        "seeds": seeds,
+        "duration": args.duration,
+        "jobs": args.jobs,
+        "speed": args.speed,
+        "camera": args.camera,
+        "wall_seconds": round(wall, 1),
+        "missions_run": len(todo),
+        "failed": [o.spec.name for o in outcomes if not o.ok],
+        "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
+    (out / "bench.json").write_text(json.dumps(meta, indent=2) + "\n", encoding="utf-8")
+    print((out / "table.md").read_text(encoding="utf-8"))
+    for problem in problems:
+        print(f"not aggregated: {problem}", file=sys.stderr)
+    print(f"{len(todo)} mission(s) in {wall:.0f} s wall")
+    print(f"table  {out / 'table.md'}  {out / 'table.csv'}\nfigure {out / 'score_vs_time.png'}")
+    failed = [o for o in outcomes if not o.ok]
+    return 1 if failed or not rows else 0
+
+
+def cmd_report(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    out = args.out.expanduser().resolve()
+    runs, problems = results.load_runs(out / "runs")
+    if not runs:
+        parser.error(f"OUT: no readable run folders under {out / 'runs'}")
+    rows = results.aggregate(runs)
+    durations = {r.duration for r in runs}
+    results.write_tables(rows, out, durations.pop() if len(durations) == 1 else None)
+    plot.score_vs_time(runs, rows, out / "score_vs_time.png")
+    for problem in problems:
+        print(f"not aggregated: {problem}", file=sys.stderr)
+    print((out / "table.md").read_text(encoding="utf-8"))
+    print(f"figure {out / 'score_vs_time.png'}")
+    return 0

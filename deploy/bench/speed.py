@@ -1,0 +1,9 @@
+"""`auro bench speed` (placeholder while being written)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    pass
