@@ -148,6 +148,7 @@ class Navigator:
         # Plans on the static map alone tell a permanent failure from a passing robot.
         self.static_planner = Planner(static_costmap or Costmap(costmap.grid, costmap.params), self.params.planner)
         self.checker = CollisionChecker(costmap, self.params.controller.footprint_padding)
+        self.static_checker = CollisionChecker(self.static_planner.costmap, self.params.controller.footprint_padding)
         self.follower = PathFollower(self.checker, self.params.controller)
         self.active: _Active | None = None
         self.last_command = Command(0.0, 0.0)
@@ -331,14 +332,22 @@ class Navigator:
         act.need_plan = act.force_switch = False
         reach = max(goal.xy_tolerance, p.final_approach)
         plan = self.planner.plan((pose[0], pose[1]), (goal.x, goal.y), reach)
-        if not plan.ok:
+        pts, target = self._final_path(plan, self.checker) if plan.ok else (plan.points, None)
+        if not plan.ok or (target is not None and math.hypot(target[0] - goal.x, target[1] - goal.y) > goal.xy_tolerance):
             static = self.static_planner.plan((pose[0], pose[1]), (goal.x, goal.y), reach)
             if not static.ok:
                 self._finish(res, NavState.ABORTED, _PLAN_REASONS[static.status], static.detail)
                 return
+            _, st_target = self._final_path(static, self.static_checker)
+            if st_target is not None and math.hypot(st_target[0] - goal.x, st_target[1] - goal.y) > goal.xy_tolerance:
+                detail = "the robot does not fit within tolerance of the goal"
+                self._finish(res, NavState.ABORTED, NavReason.GOAL_OCCUPIED, detail)
+                return
             # Only the obstacle layer is in the way (another robot, a stale mark): stop, wait for
             # it to clear and let the blocked timer start recoveries.
-            res.notes.append(f"planning failed on the live costmap ({plan.status.value}: {plan.detail}); waiting")
+            if len(self.follower.path) or act.blocked_since is None:  # once per blockage, not per replan
+                why = plan.detail if not plan.ok else "the goal is taken by an obstacle the map does not have"
+                res.notes.append(f"no way to the goal on the live costmap ({why}); waiting")
             self.follower.set_path(np.zeros((0, 2)))
             act.need_plan = act.force_switch = True
             return
@@ -348,15 +357,19 @@ class Navigator:
             old_cost = self.planner.path_cost(np.concatenate([[pose[:2]], old_rest])) if len(old_rest) else math.inf
             if self.follower.deviation(pose[0], pose[1]) < p.max_deviation and plan.cost > p.path_switch_ratio * old_cost:
                 return  # keep following the current path
-        self._adopt(res, act, plan)
+        act.planned_points = len(plan.points)
+        act.target = target
+        self.follower.set_path(pts)
+        act.last_goal_distance = math.inf
+        res.plan = (goal.goal_id, pts)
 
-    def _adopt(self, res: StepResult, act: _Active, plan: Plan) -> None:
-        """Follow `plan`, extended by a straight final approach when it ends short of the goal;
-        aborts GOAL_OCCUPIED when the goal stays out of reach."""
-        goal = act.goal
+    def _final_path(self, plan: Plan, checker: CollisionChecker) -> tuple[F64, tuple[float, float] | None]:
+        """The plan, extended by a straight final approach when it ends short of the goal, and the
+        point the robot will aim for."""
+        assert self.active is not None
+        goal = self.active.goal
         pts = plan.points
-        act.planned_points = len(pts)
-        act.target = plan.goal
+        target = plan.goal
         if plan.goal is not None and plan.goal != (goal.x, goal.y) and len(pts) >= 2:
             # The goal itself is in the inscribed zone: drive the last stretch straight to it when
             # the body fits there (the collision check then guards every tick).
@@ -365,15 +378,10 @@ class Navigator:
             n = max(2, math.ceil(float(np.hypot(*d)) / 0.02) + 1)
             line = pts[-1] + np.linspace(0.0, 1.0, n)[:, None] * d
             poses = np.column_stack([line, np.full(n, heading)])
-            if not self.checker.collides(poses).any():
+            if not checker.collides(poses).any():
                 pts = np.concatenate([pts, line[1:]])
-                act.target = (goal.x, goal.y)
-        if act.target is not None and math.hypot(act.target[0] - goal.x, act.target[1] - goal.y) > goal.xy_tolerance:
-            self._finish(res, NavState.ABORTED, NavReason.GOAL_OCCUPIED, "the robot does not fit within tolerance of the goal")
-            return
-        self.follower.set_path(pts)
-        act.last_goal_distance = math.inf
-        res.plan = (goal.goal_id, pts)
+                target = (goal.x, goal.y)
+        return pts, target
 
     def _check_blocked(self, res: StepResult, act: _Active, now: float, pose: Pose2, blocked: bool) -> None:
         if not blocked:
