@@ -62,7 +62,7 @@ class Outcome:
     returncode: int
     wall: float  # [s] the whole `auro up`, startup included
     port: int
-    summary: dict[str, object] = field(default_factory=dict)
+    summary: dict[str, Any] = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
