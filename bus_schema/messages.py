@@ -62,8 +62,9 @@ class Odometry(Message):
     """Odom-frame pose of base_footprint and its body-frame twist."""
 
     stamp: Stamp
-    x: Coord = Field(description="odom-frame x [m]")
-    y: Coord = Field(description="odom-frame y [m]")
+    # Odometry drifts without bound in principle; only absurd values are refused.
+    x: Finite = Field(ge=-1e4, le=1e4, description="odom-frame x [m]")
+    y: Finite = Field(ge=-1e4, le=1e4, description="odom-frame y [m]")
     yaw: Yaw
     linear_x: Finite = Field(ge=-5.0, le=5.0, description="forward speed [m/s]")
     angular_z: Finite = Field(ge=-20.0, le=20.0, description="yaw rate [rad/s]")
