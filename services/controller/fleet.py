@@ -1,0 +1,766 @@
+"""The `fleet` strategy: robots that share one world model, claim what they chase, plan by value
+per round-trip time (swaps included), approach on fresh detections and explore systematically.
+
+Inputs beyond the seed's: the fused item map and coverage of `services.world_model`, every
+robot's FleetState (claims, goals), item_holders (the held colour), poses of the others, and this
+robot's own nav plan (to route a held item around cheaper ones it would otherwise swap for).
+
+States: DECIDE picks the best option (fleet_plan) and asks for its items; CLAIM waits until the
+world model grants them to this robot (claims are exclusive); APPROACH drives to the item to pick
+up or swap for, its estimate refined by this robot's own detections (camera offset included) and
+the goal re-sent when the estimate moves; SEARCH looks around after a missed pickup; HOME drives
+to this robot's own drop lane; EXPLORE drives to the viewpoint with the most stale item-bearing
+floor in view. Any holding change (pickup, swap, delivery) re-plans at once. While the shared map
+is stale the robot runs a local model of its own detections and claims nothing.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import ClassVar
+
+import numpy as np
+from pydantic import BaseModel
+
+from bus_schema import keys, world
+from bus_schema.messages import (
+    Colour,
+    FleetState,
+    ItemHolders,
+    ItemList,
+    NavGoal,
+    NavPlan,
+    NavState,
+    RobotPose,
+    WorldCoverage,
+    WorldItems,
+)
+from services.controller.fleet_plan import (
+    HOME_GOAL_X,
+    Explorer,
+    ItemView,
+    Option,
+    PlanParams,
+    detour_waypoint,
+    home_lane,
+    options_free,
+    options_holding,
+)
+from services.controller.strategy import (
+    Action,
+    CancelGoal,
+    GoalResponse,
+    Log,
+    NavResult,
+    Publish,
+    SendGoal,
+    Snapshot,
+    Strategy,
+    StrategyContext,
+    Transition,
+)
+from services.world_model import camera
+from services.world_model.fusion import Coverage, WorldModel, nearest_centre
+from services.world_model.history import PoseHistory
+
+
+class State(StrEnum):
+    WAIT = "WAIT"
+    DECIDE = "DECIDE"
+    CLAIM = "CLAIM"
+    APPROACH = "APPROACH"
+    SEARCH = "SEARCH"
+    HOME = "HOME"
+    EXPLORE = "EXPLORE"
+    PARKED = "PARKED"
+
+
+@dataclass(frozen=True)
+class FleetParams:
+    """map_stale: the shared map counts as lost after [s]; claim_timeout: give up waiting for a
+    grant [s]; resend_distance / resend_period: re-send an item goal when its estimate moved this
+    far [m], at most this often [s]; item_tolerance: item goal xy tolerance [m]; arrive_grace: wait
+    for item_holders after arriving [s]; search_tries: local search goals after a miss;
+    exclude_time: a failed item is left alone this long [s]; replan_period: re-evaluate options
+    while approaching or exploring [s]; switch_gain: a new option must beat the current one by
+    this factor; state_period: FleetState heartbeat [s]; leg_timeout_*: a leg is abandoned after
+    its expected time times the factor plus the slack [s]; max_detours per leg; gate: own-detection
+    match radius around the target estimate [m]."""
+
+    map_stale: float = 1.5
+    claim_timeout: float = 1.0
+    resend_distance: float = 0.04
+    resend_period: float = 0.4
+    item_tolerance: float = 0.06
+    arrive_grace: float = 0.35
+    search_tries: int = 2
+    exclude_time: float = 20.0
+    replan_period: float = 1.0
+    switch_gain: float = 1.3
+    state_period: float = 0.5
+    leg_timeout_factor: float = 2.5
+    leg_timeout_slack: float = 15.0
+    max_detours: int = 4
+    gate: float = 0.35
+    plan: PlanParams = field(default_factory=PlanParams)
+
+
+@dataclass
+class _Target:
+    """The item being approached: id, colour, the estimate [m] with its covariance, and why."""
+
+    item_id: int
+    colour: Colour
+    x: float
+    y: float
+    cov: np.ndarray
+    purpose: str  # "pickup" or "swap"
+    predicted: bool = False
+    own_seen: float = -math.inf  # stamp of the newest own detection fused [s]
+
+
+@dataclass
+class _Goal:
+    goal: NavGoal
+    kind: str  # ITEM, HOME, EXPLORE, DETOUR, SEARCH
+    sent_at: float
+    accepted: bool = False
+    expected: float = 30.0  # [s]
+
+
+class FleetStrategy(Strategy):
+    name = "fleet"
+    extra_inputs: ClassVar[dict[str, tuple[str, type[BaseModel]]]] = {
+        "world": (keys.WORLD_ITEMS, WorldItems),
+        "coverage": (keys.WORLD_COVERAGE, WorldCoverage),
+        "fleet": (keys.ALL_FLEET_STATES, FleetState),
+        "holders": (keys.ITEM_HOLDERS, ItemHolders),
+        "poses": (keys.ALL_POSES, RobotPose),
+        "plans": (keys.ALL_PLANS, NavPlan),
+    }
+
+    def __init__(self, ctx: StrategyContext, params: FleetParams | None = None, *, explorer: Explorer | None = None) -> None:
+        super().__init__(ctx)
+        self.params = params or FleetParams()
+        self._state = State.WAIT
+        self.history = PoseHistory()
+        self.local = WorldModel(coverage=False)
+        cov = Coverage()
+        self.cells = cov.centres()
+        self.explorer = explorer or Explorer(*self.cells)
+        self.goal: _Goal | None = None
+        self.option: Option | None = None
+        self.leg = 0
+        self.target: _Target | None = None
+        self.want: list[int] = []
+        self.claimed: list[int] = []
+        self.holding: Colour | None = None
+        self.held_cluster: tuple[float, float] | None = None
+        self.rate = 0.2  # going rate [points/s], the best cycle rate of the last free decision
+        self.excluded: dict[int, float] = {}  # item id -> until [s]
+        self.claim_since = 0.0
+        self.arrived_at: float | None = None
+        self.search_left = 0
+        self.detours = 0
+        self.final_goal: tuple[str, float, float, float | None, float] | None = None  # kind, x, y, yaw, tolerance
+        self.last_frame = -math.inf
+        self.last_replan = -math.inf
+        self.last_state_pub = -math.inf
+        self.published: tuple[object, ...] = ()
+        self.checked_plan: str | None = None
+        self.lane_y: float | None = None
+        self.map_stamp = -math.inf
+        self.world_items: list[ItemView] = []
+        self.granted: dict[int, str] = {}
+        self.peers: dict[str, FleetState] = {}
+        self.peer_poses: dict[str, RobotPose] = {}
+        self.plan_msg: NavPlan | None = None
+        self.coverage: WorldCoverage | None = None
+        self.decisions = 0
+
+    @property
+    def state(self) -> str:
+        return self._state.value
+
+    # --- helpers -------------------------------------------------------------------------------
+
+    def _go(self, new: State, reason: str, actions: list[Action]) -> None:
+        if new is not self._state:
+            actions.append(Transition(self._state.value, new.value, reason[:256]))
+        self._state = new
+
+    def _send(
+        self, snap: Snapshot, kind: str, x: float, y: float, actions: list[Action], *, yaw: float | None = None,
+        tolerance: float = 0.15, expected: float = 30.0,
+    ) -> None:  # fmt: skip
+        (x0, x1), (y0, y1) = world.INTERIOR_X, world.INTERIOR_Y
+        x, y = min(max(x, x0 + 0.1), x1 - 0.1), min(max(y, y0 + 0.1), y1 - 0.1)
+        goal = NavGoal(
+            goal_id=self.ctx.new_goal_id(kind), x=x, y=y, yaw=yaw, xy_tolerance=tolerance, yaw_tolerance=0.3,
+            behaviour=kind,
+        )  # fmt: skip
+        self.goal = _Goal(goal, kind, snap.now, expected=expected)
+        self.checked_plan = None
+        actions.append(SendGoal(goal))
+
+    def _cancel(self, actions: list[Action]) -> None:
+        if self.goal is not None:
+            actions.append(CancelGoal(self.goal.goal.goal_id))
+            self.goal = None
+
+    def _map_fresh(self, now: float) -> bool:
+        return now - self.map_stamp <= self.params.map_stale
+
+    def _items(self, now: float) -> list[ItemView]:
+        """Items this robot may plan with: the shared map (minus others' claims) or its own model."""
+        if self._map_fresh(now):
+            items = [i for i in self.world_items if self.granted.get(i.item_id) in (None, self.ctx.robot)]
+        else:
+            items = [
+                ItemView(t.track_id, t.colour, t.value, t.x, t.y, t.sigma, t.cluster, t.predicted)
+                for t in self.local.snapshot()
+            ]
+        return [i for i in items if self.excluded.get(i.item_id, -math.inf) <= now]
+
+    def _find(self, item_id: int) -> ItemView | None:
+        return next((i for i in self.world_items if i.item_id == item_id), None)
+
+    def _others_xy(self) -> list[tuple[float, float]]:
+        return [(p.x, p.y) for r, p in self.peer_poses.items() if r != self.ctx.robot]
+
+    # --- inputs --------------------------------------------------------------------------------
+
+    def _ingest(self, snap: Snapshot) -> None:
+        if snap.pose is not None and snap.pose.localised:
+            self.history.add(snap.pose.stamp, snap.pose.x, snap.pose.y, snap.pose.yaw)
+        extras = snap.extras
+        for msg in extras.get("world", {}).values():
+            if isinstance(msg, WorldItems) and msg.stamp > self.map_stamp:
+                self.map_stamp = msg.stamp
+                self.world_items = [
+                    ItemView(i.item_id, i.colour, i.value, i.x, i.y, i.sigma, (i.cluster_x, i.cluster_y), i.predicted)
+                    for i in msg.items
+                ]
+                self.granted = {i.item_id: i.claimed_by for i in msg.items if i.claimed_by is not None}
+        for msg in extras.get("coverage", {}).values():
+            if isinstance(msg, WorldCoverage):
+                self.coverage = msg
+        for msg in extras.get("fleet", {}).values():
+            if isinstance(msg, FleetState):
+                self.peers[msg.robot_id] = msg
+        for key, msg in extras.get("poses", {}).items():
+            robot = key.split("/")[-2] if "/" in key else ""
+            if isinstance(msg, RobotPose) and robot.startswith("robot"):
+                self.peer_poses[robot] = msg
+        for key, msg in extras.get("plans", {}).items():
+            if isinstance(msg, NavPlan) and key.endswith(keys.nav_plan(self.ctx.robot)):
+                self.plan_msg = msg
+
+    def _holder_colour(self, snap: Snapshot) -> Colour | None:
+        for msg in snap.extras.get("holders", {}).values():
+            if isinstance(msg, ItemHolders):
+                for h in msg.data:
+                    if h.robot_id == self.ctx.robot:
+                        return h.item_colour if h.holding_item else None
+        return None
+
+    def _own_frame(self, snap: Snapshot) -> list[tuple[camera.Measurement, Colour]]:
+        """Measurements of this robot's newest camera frame (once per frame), also fed to the
+        local model."""
+        items: ItemList | None = snap.items
+        if items is None or items.stamp <= self.last_frame:
+            return []
+        self.last_frame = items.stamp
+        pose = self.history.at(items.stamp)
+        if pose is None:
+            return []
+        self.local.observe(self.ctx.robot, items.stamp, pose, items.items, self._others_xy(), self.ctx.focal_length)
+        return [(camera.measure(pose, item, self.ctx.focal_length), item.colour) for item in items.items]
+
+    # --- the step ------------------------------------------------------------------------------
+
+    def step(self, snap: Snapshot) -> list[Action]:
+        actions: list[Action] = []
+        self._ingest(snap)
+        frame = self._own_frame(snap)
+        if snap.pose is None:
+            if self._state is State.WAIT:
+                return actions
+        elif self._state is State.WAIT:
+            self._go(State.DECIDE, "pose known", actions)
+        self._holding_events(snap, actions)
+        self._goal_events(snap, actions)
+        if snap.pose is not None:
+            match self._state:
+                case State.DECIDE:
+                    self._decide(snap, actions)
+                case State.CLAIM:
+                    self._claim(snap, actions)
+                case State.APPROACH:
+                    self._approach(snap, frame, actions)
+                case State.SEARCH:
+                    self._search(snap, frame, actions)
+                case State.HOME:
+                    self._home(snap, actions)
+                case State.EXPLORE:
+                    self._explore(snap, actions)
+                case State.PARKED | State.WAIT:
+                    pass
+            self._check_detour(snap, actions)
+        self._publish_state(snap, actions)
+        return actions
+
+    # --- events --------------------------------------------------------------------------------
+
+    def _holding_events(self, snap: Snapshot, actions: list[Action]) -> None:
+        colour = self._holder_colour(snap)
+        if snap.holding is False:
+            colour = None
+        if colour == self.holding:
+            return
+        before, self.holding = self.holding, colour
+        pose = snap.pose
+        x, y = (pose.x, pose.y) if pose else (0.0, 0.0)
+        if before is None and colour is not None:
+            self.local.on_pickup(self.ctx.robot, snap.now, x, y, colour)
+            t = self.target
+            self.held_cluster = (
+                self._cluster_of(t.item_id) if t is not None and t.colour == colour else nearest_centre(colour, x, y)
+            )
+            planned = t is not None and t.purpose == "pickup" and t.colour == colour
+            actions.append(Log(f"picked up {colour.value} at ({x:.2f}, {y:.2f}){'' if planned else ' (unplanned)'}"))
+            if planned and self.option is not None and self.option.kind == "UPGRADE":
+                self._next_leg(snap, actions, "picked up the upgrade's cheap item")
+            else:
+                self._replan(snap, actions, f"holding {colour.value}")
+        elif before is not None and colour is not None:
+            self.local.on_swap(self.ctx.robot, snap.now, x, y, before, colour)
+            t = self.target
+            planned = t is not None and t.purpose == "swap" and t.colour == colour
+            actions.append(Log(f"swapped {before.value} for {colour.value} at ({x:.2f}, {y:.2f}){'' if planned else ' (unplanned)'}"))
+            self._replan(snap, actions, f"swapped for {colour.value}")
+        elif before is not None and colour is None:
+            self.local.on_delivery(self.ctx.robot, snap.now, before)
+            actions.append(Log(f"delivered {before.value}"))
+            self.held_cluster = None
+            self._replan(snap, actions, f"delivered {before.value}")
+
+    def _cluster_of(self, item_id: int) -> tuple[float, float] | None:
+        item = self._find(item_id)
+        return item.cluster if item is not None else None
+
+    def _goal_events(self, snap: Snapshot, actions: list[Action]) -> None:
+        g = self.goal
+        if g is None:
+            return
+        gid = g.goal.goal_id
+        for event in snap.events:
+            if isinstance(event, GoalResponse) and event.goal_id == gid:
+                if event.accepted:
+                    g.accepted = True
+                else:
+                    actions.append(Log(f"goal {gid} refused: {event.reason}", logging.WARNING))
+                    self.goal = None
+                    self._on_goal_end(snap, g, NavState.ABORTED, actions)
+                    return
+            elif isinstance(event, NavResult) and event.goal_id == gid:
+                self.goal = None
+                if event.state is not NavState.SUCCEEDED:
+                    actions.append(Log(f"{g.kind} goal {event.state.value} ({event.reason.value}) {event.detail}"))
+                self._on_goal_end(snap, g, event.state, actions)
+                return
+        limit = g.expected * self.params.leg_timeout_factor + self.params.leg_timeout_slack
+        if snap.now - g.sent_at > limit:
+            actions.append(Log(f"{g.kind} goal exceeded {limit:.0f} s: cancelling"))
+            self._cancel(actions)
+            self._on_goal_end(snap, g, NavState.ABORTED, actions)
+
+    def _on_goal_end(self, snap: Snapshot, g: _Goal, state: NavState, actions: list[Action]) -> None:
+        ok = state is NavState.SUCCEEDED
+        if g.kind == "DETOUR":
+            self._resume_final(snap, actions)
+            return
+        if self._state is State.APPROACH and g.kind == "ITEM":
+            if ok:
+                self.arrived_at = snap.now
+            else:
+                self._fail_target(snap, actions, f"item goal {state.value}")
+        elif self._state is State.SEARCH:
+            self.arrived_at = snap.now
+        elif self._state is State.HOME:
+            if self.holding is not None:
+                # Not delivered yet (still outside the zone?): drive deeper in.
+                self._send(snap, "HOME", HOME_GOAL_X - 0.15, self.lane_y or 0.0, actions, tolerance=0.1, expected=10.0)
+        elif self._state is State.EXPLORE:
+            self._go(State.DECIDE, f"explore goal {state.value.lower()}", actions)
+
+    # --- deciding ------------------------------------------------------------------------------
+
+    def _replan(self, snap: Snapshot, actions: list[Action], why: str) -> None:
+        self.option = None
+        self.target = None
+        self.want, self.claimed = [], []
+        self.search_left = 0
+        self.arrived_at = None
+        self.final_goal = None
+        self.detours = 0
+        self._go(State.DECIDE, why, actions)
+
+    def _remaining(self, now: float) -> float:
+        return self.ctx.return_time - now
+
+    def _best(self, snap: Snapshot) -> Option | None:
+        pose = snap.pose
+        assert pose is not None
+        items = self._items(snap.now)
+        remaining = self._remaining(snap.now)
+        p = self.params.plan
+        if self.holding is None:
+            opts = options_free((pose.x, pose.y), items, remaining, p, upgrades=True)
+            if opts:
+                self.rate = max(0.05, opts[0].score)
+            return opts[0] if opts and opts[0].score >= p.min_rate else None
+        value = {Colour.RED: 5, Colour.GREEN: 10, Colour.BLUE: 15}[self.holding]
+        opts = options_holding((pose.x, pose.y), value, self.holding, self.held_cluster, items, remaining, self.rate, p)
+        return opts[0] if opts else None
+
+    def _decide(self, snap: Snapshot, actions: list[Action]) -> None:
+        pose = snap.pose
+        assert pose is not None
+        if self._remaining(snap.now) <= 0:
+            if self.holding is None:
+                self._cancel(actions)
+                self._go(State.PARKED, "mission time is up", actions)
+                return
+        self.decisions += 1
+        self.last_replan = snap.now
+        best = self._best(snap)
+        if best is None:
+            if self.holding is not None:
+                self._start_home(snap, actions, "holding; no better option")
+            else:
+                self._start_explore(snap, actions, "no item worth fetching known")
+            return
+        self.option, self.leg = best, 0
+        if best.kind == "HOME":
+            self._start_home(snap, actions, f"holding; home is best ({best.score:.2f})")
+            return
+        self.want = list(best.ids)
+        if self._map_fresh(snap.now):
+            self.claim_since = snap.now
+            self._go(State.CLAIM, f"{best.kind} {best.ids} worth {best.reward:.1f} in {best.duration:.0f} s", actions)
+            self._claim(snap, actions)
+        else:
+            self._start_leg(snap, actions, f"{best.kind} {best.ids} (local map)")
+
+    def _claim(self, snap: Snapshot, actions: list[Action]) -> None:
+        if not self._map_fresh(snap.now):
+            self._start_leg(snap, actions, "shared map lost: going on alone")
+            return
+        owners = [self.granted.get(i) for i in self.want]
+        if any(o is not None and o != self.ctx.robot for o in owners):
+            self.want = []
+            self._go(State.DECIDE, "claimed by another robot", actions)
+            return
+        if all(o == self.ctx.robot for o in owners):
+            self.claimed = list(self.want)
+            self._start_leg(snap, actions, f"granted {self.want}")
+            return
+        if any(self._find(i) is None for i in self.want) or snap.now - self.claim_since > self.params.claim_timeout:
+            self.want = []
+            self._go(State.DECIDE, "claim not granted", actions)
+
+    def _start_leg(self, snap: Snapshot, actions: list[Action], why: str) -> None:
+        opt = self.option
+        if opt is None:
+            self._go(State.DECIDE, "no option", actions)
+            return
+        ids = opt.ids
+        if self.leg >= len(ids):
+            self._start_home(snap, actions, why)
+            return
+        item_id = ids[self.leg]
+        item = self._find(item_id) if self._map_fresh(snap.now) else None
+        if item is None:
+            local = self.local.tracks.get(item_id)
+            if local is None:
+                self._replan(snap, actions, f"item {item_id} vanished")
+                return
+            item = ItemView(local.track_id, local.colour, local.value, local.x, local.y, local.sigma, local.cluster, local.predicted)
+        purpose = "swap" if self.holding is not None else "pickup"
+        s = max(item.sigma, 0.05)
+        self.target = _Target(item.item_id, item.colour, item.x, item.y, np.eye(2) * s * s, purpose, item.predicted)
+        self.search_left = self.params.search_tries
+        self.arrived_at = None
+        self.detours = 0
+        self._go(State.APPROACH, f"{purpose} {item.colour.value} #{item.item_id}: {why}", actions)
+        self._send_item_goal(snap, actions)
+
+    def _next_leg(self, snap: Snapshot, actions: list[Action], why: str) -> None:
+        self.leg += 1
+        if self.option is not None and self.leg < len(self.option.ids):
+            self.claimed = [i for i in self.claimed if i in self.option.ids[self.leg :]]
+            self.want = list(self.option.ids[self.leg :])
+            self._start_leg(snap, actions, why)
+        else:
+            self._start_home(snap, actions, why)
+
+    def _send_item_goal(self, snap: Snapshot, actions: list[Action]) -> None:
+        t = self.target
+        pose = snap.pose
+        if t is None or pose is None:
+            return
+        d = math.hypot(t.x - pose.x, t.y - pose.y)
+        expected = self.params.plan.start_cost + d * self.params.plan.detour / self.params.plan.speed
+        if t.predicted:
+            # Look at the cluster from a metre away, facing it: the respawn shows up in view.
+            ax, ay = t.x - pose.x, t.y - pose.y
+            n = math.hypot(ax, ay) or 1.0
+            vx, vy = t.x - 0.9 * ax / n, t.y - 0.9 * ay / n
+            if d < 1.0:
+                vx, vy = pose.x, pose.y
+            self._send(snap, "ITEM", vx, vy, actions, yaw=math.atan2(ay, ax), tolerance=0.2, expected=expected)
+            return
+        self._send(snap, "ITEM", t.x, t.y, actions, tolerance=self.params.item_tolerance, expected=expected)
+
+    # --- approaching ---------------------------------------------------------------------------
+
+    def _refine(self, snap: Snapshot, frame: list[tuple[camera.Measurement, Colour]]) -> bool:
+        """Fuse own detections of the target's colour near its estimate; True when it moved."""
+        t = self.target
+        if t is None:
+            return False
+        moved = False
+        gate = max(self.params.gate, 3 * math.sqrt(float(np.max(np.linalg.eigvalsh(t.cov)))))
+        if t.predicted:
+            gate = 0.8
+        best: camera.Measurement | None = None
+        for m, colour in frame:
+            if colour != t.colour:
+                continue
+            d = math.hypot(m.x - t.x, m.y - t.y)
+            if d <= gate and (best is None or d < math.hypot(best.x - t.x, best.y - t.y)):
+                best = m
+        if best is not None:
+            if t.predicted:
+                t.x, t.y, t.cov, t.predicted = best.x, best.y, best.cov.copy(), False
+            else:
+                info = np.linalg.inv(t.cov)
+                info_m = np.linalg.inv(best.cov)
+                cov = np.linalg.inv(info + info_m)
+                mean = cov @ (info @ np.array([t.x, t.y]) + info_m @ np.array([best.x, best.y]))
+                t.x, t.y, t.cov = float(mean[0]), float(mean[1]), cov
+            t.own_seen = self.last_frame
+            moved = True
+        elif self._map_fresh(snap.now):
+            item = self._find(t.item_id)
+            if item is not None and not item.predicted and snap.now - t.own_seen > 1.0:
+                if math.hypot(item.x - t.x, item.y - t.y) > 0.01 or t.predicted:
+                    t.x, t.y, t.predicted = item.x, item.y, False
+                    t.cov = np.eye(2) * max(item.sigma, 0.02) ** 2
+                    moved = True
+        return moved
+
+    def _approach(self, snap: Snapshot, frame: list[tuple[camera.Measurement, Colour]], actions: list[Action]) -> None:
+        t = self.target
+        pose = snap.pose
+        assert pose is not None
+        if t is None:
+            self._go(State.DECIDE, "no target", actions)
+            return
+        if self._map_fresh(snap.now) and self._find(t.item_id) is None and snap.now - t.own_seen > 1.0:
+            self._replan(snap, actions, f"target #{t.item_id} is gone from the map")
+            return
+        if self._map_fresh(snap.now) and self.granted.get(t.item_id) not in (None, self.ctx.robot):
+            self._replan(snap, actions, f"target #{t.item_id} granted to another robot")
+            return
+        was_predicted = t.predicted
+        if self._refine(snap, frame):
+            g = self.goal
+            far = g is None or math.hypot(g.goal.x - t.x, g.goal.y - t.y) > self.params.resend_distance
+            if (was_predicted and not t.predicted) or (
+                far and (g is None or snap.now - g.sent_at >= self.params.resend_period) and self.final_goal is None
+            ):
+                self._send_item_goal(snap, actions)
+                self.arrived_at = None
+        if self.arrived_at is not None and snap.now - self.arrived_at >= self.params.arrive_grace:
+            self.arrived_at = None
+            if t.predicted:
+                self._fail_target(snap, actions, "predicted respawn not found")
+                return
+            self._start_search(snap, actions)
+            return
+        if snap.now - self.last_replan >= self.params.replan_period * 2 and self.holding is None and self.option:
+            self.last_replan = snap.now
+            best = self._best(snap)
+            if best is not None and best.ids != self.option.ids and best.score > self.option.score * self.params.switch_gain:
+                self._cancel(actions)
+                self._replan(snap, actions, f"better option {best.kind} {best.ids} ({best.score:.2f} > {self.option.score:.2f})")
+
+    def _fail_target(self, snap: Snapshot, actions: list[Action], why: str) -> None:
+        if self.target is not None:
+            self.excluded[self.target.item_id] = snap.now + self.params.exclude_time
+        self._replan(snap, actions, why)
+
+    def _start_search(self, snap: Snapshot, actions: list[Action]) -> None:
+        """A missed pickup: back off and look at the spot again (the camera cannot see what is
+        under the robot); after `search_tries` looks, give the item up for a while."""
+        t, pose = self.target, snap.pose
+        assert t is not None and pose is not None
+        if self.search_left <= 0:
+            self._fail_target(snap, actions, f"item #{t.item_id} not found after searching")
+            return
+        self.search_left -= 1
+        back = 0.4 if self.search_left % 2 else 0.55
+        a = pose.yaw + (0.0 if self.search_left % 2 else 0.6)
+        bx, by = t.x - back * math.cos(a), t.y - back * math.sin(a)
+        self._go(State.SEARCH, f"missed #{t.item_id}: looking again", actions)
+        self.arrived_at = None
+        self._send(snap, "SEARCH", bx, by, actions, yaw=math.atan2(t.y - by, t.x - bx), tolerance=0.12, expected=6.0)
+
+    def _search(self, snap: Snapshot, frame: list[tuple[camera.Measurement, Colour]], actions: list[Action]) -> None:
+        t = self.target
+        if t is None:
+            self._go(State.DECIDE, "no target", actions)
+            return
+        before = t.own_seen
+        self._refine(snap, frame)
+        if t.own_seen > before:
+            self._go(State.APPROACH, f"found #{t.item_id} again", actions)
+            self._send_item_goal(snap, actions)
+            return
+        if self.arrived_at is not None and snap.now - self.arrived_at >= 0.5:
+            self._start_search(snap, actions)
+
+    # --- home ---------------------------------------------------------------------------------
+
+    def _start_home(self, snap: Snapshot, actions: list[Action], why: str) -> None:
+        pose = snap.pose
+        assert pose is not None
+        self.target = None
+        self.want, self.claimed = [], []
+        others = [
+            s.goal_y for r, s in self.peers.items()
+            if r != self.ctx.robot and s.task == "HOME" and s.goal_y is not None and snap.now - s.stamp < 3.0
+        ]  # fmt: skip
+        self.lane_y = home_lane(pose.y, others)
+        self.detours = 0
+        self._go(State.HOME, why, actions)
+        expected = self.params.plan.start_cost + max(0.0, pose.x - HOME_GOAL_X) / self.params.plan.speed
+        self._send(snap, "HOME", HOME_GOAL_X, self.lane_y, actions, tolerance=0.1, expected=expected)
+
+    def _home(self, snap: Snapshot, actions: list[Action]) -> None:
+        if self.holding is None:
+            self._go(State.DECIDE, "nothing to deliver", actions)
+            return
+        if self.goal is None and self.final_goal is None:
+            self._send(snap, "HOME", HOME_GOAL_X - 0.1, self.lane_y or 0.0, actions, tolerance=0.1, expected=10.0)
+
+    # --- exploring -----------------------------------------------------------------------------
+
+    def _start_explore(self, snap: Snapshot, actions: list[Action], why: str) -> None:
+        pose = snap.pose
+        assert pose is not None
+        if self.coverage is not None and self.coverage.width * self.coverage.height == len(self.cells[0]):
+            ages = np.asarray(self.coverage.age, dtype=np.float64)
+        else:
+            ages = np.full(len(self.cells[0]), 999.0)
+        others = [
+            (s.goal_x, s.goal_y) for r, s in self.peers.items()
+            if r != self.ctx.robot and s.task == "EXPLORE" and s.goal_x is not None and s.goal_y is not None
+            and snap.now - s.stamp < 3.0
+        ]  # fmt: skip
+        vp = self.explorer.choose((pose.x, pose.y, pose.yaw), ages, others, self.params.plan)
+        if vp is None:
+            vp_x, vp_y, yaw = -1.0, 0.0, 0.0
+        else:
+            vp_x, vp_y, yaw = vp.x, vp.y, vp.yaw
+        self.option = None
+        self._go(State.EXPLORE, f"{why}: viewpoint ({vp_x:.1f}, {vp_y:.1f}) yaw {yaw:.2f}", actions)
+        d = math.hypot(vp_x - pose.x, vp_y - pose.y)
+        self._send(snap, "EXPLORE", vp_x, vp_y, actions, yaw=yaw, tolerance=0.25,
+                   expected=self.params.plan.start_cost + d / self.params.plan.speed)  # fmt: skip
+
+    def _explore(self, snap: Snapshot, actions: list[Action]) -> None:
+        if snap.now - self.last_replan < self.params.replan_period:
+            return
+        self.last_replan = snap.now
+        best = self._best(snap)
+        if best is not None:
+            self._cancel(actions)
+            self._go(State.DECIDE, "an item worth fetching is known", actions)
+            self._decide(snap, actions)
+
+    # --- detours around cheaper items while holding ---------------------------------------------------
+
+    def _hazards(self) -> list[tuple[float, float]]:
+        if self.holding is None:
+            return []
+        value = {Colour.RED: 5, Colour.GREEN: 10, Colour.BLUE: 15}[self.holding]
+        skip = self.target.item_id if self.target is not None else -1
+        return [(i.x, i.y) for i in self.world_items if i.colour != self.holding and i.value < value
+                and i.item_id != skip and not i.predicted]  # fmt: skip
+
+    def _check_detour(self, snap: Snapshot, actions: list[Action]) -> None:
+        g, plan, pose = self.goal, self.plan_msg, snap.pose
+        if g is None or plan is None or pose is None or plan.goal_id != g.goal.goal_id or self.checked_plan == plan.goal_id:
+            return
+        self.checked_plan = plan.goal_id
+        if g.kind == "DETOUR" or self.detours >= self.params.max_detours:
+            return
+        hazards = self._hazards()
+        if not hazards or len(plan.points) < 2:
+            return
+        path = np.asarray(plan.points, dtype=np.float64)
+        wp = detour_waypoint(path, hazards)
+        if wp is None:
+            return
+        self.detours += 1
+        self.final_goal = (g.kind, g.goal.x, g.goal.y, g.goal.yaw, g.goal.xy_tolerance)
+        actions.append(Log(f"holding {self.holding.value if self.holding else ''}: detour via ({wp[0]:.2f}, {wp[1]:.2f})"))
+        self._send(snap, "DETOUR", wp[0], wp[1], actions, tolerance=0.15, expected=10.0)
+
+    def _resume_final(self, snap: Snapshot, actions: list[Action]) -> None:
+        final, self.final_goal = self.final_goal, None
+        if final is None:
+            return
+        kind, x, y, yaw, tol = final
+        if self._state is State.APPROACH and self.target is not None:
+            self._send_item_goal(snap, actions)
+            return
+        self._send(snap, kind, x, y, actions, yaw=yaw, tolerance=tol, expected=20.0)
+
+    # --- publishing ----------------------------------------------------------------------------
+
+    def _publish_state(self, snap: Snapshot, actions: list[Action]) -> None:
+        # Only ids the world model granted to this robot are published as claimed.
+        fresh = self._map_fresh(snap.now)
+        claimed = [i for i in self.claimed if self.granted.get(i) == self.ctx.robot] if fresh else []
+        task = {
+            State.APPROACH: (self.target.purpose.upper() if self.target else "APPROACH"),
+            State.HOME: "HOME", State.EXPLORE: "EXPLORE", State.SEARCH: "SEARCH", State.CLAIM: "CLAIM",
+        }.get(self._state, self._state.value)  # fmt: skip
+        g = self.goal.goal if self.goal is not None else None
+        gx, gy = (g.x, g.y) if g is not None else (None, None)
+        if self._state is State.HOME and self.lane_y is not None:
+            gx, gy = HOME_GOAL_X, self.lane_y
+        content = (tuple(self.want[:4]), tuple(claimed[:4]), task, gx, gy, self.holding)
+        if content == self.published and snap.now - self.last_state_pub < self.params.state_period:
+            return
+        self.published = content
+        self.last_state_pub = snap.now
+        actions.append(
+            Publish(
+                keys.fleet_state(self.ctx.robot),
+                FleetState(
+                    stamp=snap.now, robot_id=self.ctx.robot, want=self.want[:4], claimed=claimed[:4], task=task,
+                    goal_x=gx, goal_y=gy, holding=self.holding,
+                ),
+            )
+        )  # fmt: skip
+
+
+STRATEGY = FleetStrategy

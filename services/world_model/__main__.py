@@ -1,0 +1,45 @@
+"""`python -m services.world_model --robots N --strategy fleet`: the fleet's shared world model."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import sys
+
+from bus_schema import world
+from bus_schema.bus import Bus
+from bus_schema.runtime import run, setup_logging
+from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_from_args
+from services.world_model.service import WorldModelSettings, run_world_model
+
+
+def parse_args(argv: list[str] | None) -> tuple[WorldModelSettings, ZenohSettings]:
+    parser = argparse.ArgumentParser(prog="python -m services.world_model", description=__doc__)
+    parser.add_argument("--robots", type=int, default=1, help="fleet size (1..3)")
+    parser.add_argument("--strategy", default="fleet", help="controller strategy; anything but fleet leaves this idle")
+    parser.add_argument("--no-obstacles", action="store_true", help="occlusion on the map without the four obstacles")
+    add_zenoh_args(parser)
+    args = parser.parse_args(argv)
+    if not 1 <= args.robots <= world.MAX_ROBOTS:
+        parser.error(f"--robots must be 1..{world.MAX_ROBOTS}, got {args.robots}")
+    if not args.strategy or not args.strategy.replace("_", "").isalnum():
+        parser.error(f"--strategy must be a strategy name, got {args.strategy!r}")
+    try:
+        zsettings = settings_from_args(args)
+    except ValueError as exc:
+        parser.error(str(exc))
+    return WorldModelSettings(args.robots, args.strategy, not args.no_obstacles), zsettings
+
+
+def main(argv: list[str] | None = None) -> int:
+    settings, zsettings = parse_args(argv)
+    setup_logging("world_model", None)
+
+    async def _main(bus: Bus, stop: asyncio.Event) -> None:
+        await run_world_model(bus, settings, stop)
+
+    return run(zsettings, "world_model", _main)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

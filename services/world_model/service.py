@@ -1,0 +1,191 @@
+"""`world_model`: the fleet's shared item map on `world/items` (10 Hz) and camera coverage on
+`world/coverage` (1 Hz), fused from every robot's detections and poses, kept exact by
+item_holders events, and the arbiter of the robots' claims (`*/fleet/state`).
+
+One process rather than a replica in every controller: the map is fused once (the machine has
+two cores), every robot and the recorder see the same map, and claims need a single arbiter to
+be exclusive. It is a paced participant at the camera rate so the map never lags sim time at
+`--speed max`. Controllers fall back on their own detections while the map is stale, so a
+restart of this service (by the runner) costs coordination for a moment, never the mission.
+Under any strategy other than `fleet` it only holds its liveliness token.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+from dataclasses import dataclass
+
+from bus_schema import keys, world
+from bus_schema.bus import Bus, Envelope
+from bus_schema.clock import Clock
+from bus_schema.messages import (
+    FleetState,
+    ItemHolders,
+    ItemList,
+    RobotPose,
+    WorldCoverage,
+    WorldItem,
+    WorldItems,
+)
+from services.world_model.fusion import WorldModel
+from services.world_model.history import PoseHistory
+
+log = logging.getLogger("auro.world_model")
+
+PERIOD = 0.1  # [sim s], the camera rate
+COVERAGE_PERIOD = 1.0  # [sim s]
+POSE_WAIT = 0.3  # a detection waits at most this long for the pose at its stamp [sim s]
+STATS_PERIOD = 30.0  # [sim s]
+
+
+@dataclass(frozen=True)
+class WorldModelSettings:
+    robots: int
+    strategy: str = "fleet"
+    with_obstacles: bool = True
+
+
+class WorldModelService:
+    def __init__(self, bus: Bus, settings: WorldModelSettings) -> None:
+        self.bus = bus
+        self.settings = settings
+        self.robots = world.robot_ids(settings.robots)
+        self.model = WorldModel(with_obstacles=settings.with_obstacles)
+        self.poses = {r: PoseHistory() for r in self.robots}
+        self.pending: dict[str, list[ItemList]] = {r: [] for r in self.robots}
+        self.holding: dict[str, tuple[bool, str | None]] = {}
+        self.frames = 0
+        self.events = 0
+
+    def on_pose(self, robot: str, env: Envelope[RobotPose]) -> None:
+        m = env.msg
+        if m.localised:
+            self.poses[robot].add(m.stamp, m.x, m.y, m.yaw)
+
+    def _others(self, robot: str, stamp: float) -> list[tuple[float, float]]:
+        out = []
+        for r in self.robots:
+            if r == robot:
+                continue
+            p = self.poses[r].at(stamp, slack=0.5) or self.poses[r].latest()
+            if p is not None:
+                # The body is centred behind the origin.
+                out.append((p[0] + world.BODY_OFFSET_X * math.cos(p[2]), p[1] + world.BODY_OFFSET_X * math.sin(p[2])))
+        return out
+
+    def on_detections(self, robot: str, msg: ItemList, now: float) -> None:
+        self.pending[robot].append(msg)
+        keep: list[ItemList] = []
+        for frame in sorted(self.pending[robot], key=lambda m: m.stamp):
+            pose = self.poses[robot].at(frame.stamp, slack=0.0)
+            if pose is None and self.poses[robot].newest < frame.stamp and now - frame.stamp < POSE_WAIT:
+                keep.append(frame)
+                continue
+            pose = pose or self.poses[robot].at(frame.stamp, slack=0.05)
+            if pose is None:
+                continue
+            self.model.observe(robot, frame.stamp, pose, frame.items, self._others(robot, frame.stamp))
+            self.frames += 1
+        self.pending[robot] = keep
+
+    def on_holders(self, msg: ItemHolders) -> None:
+        for h in msg.data:
+            if h.robot_id not in self.poses:
+                continue
+            now = (h.holding_item, h.item_colour.value if h.item_colour else None)
+            before = self.holding.get(h.robot_id)
+            self.holding[h.robot_id] = now
+            if before is None or before == now:
+                continue
+            pose = self.poses[h.robot_id].at(msg.stamp, slack=0.5) or self.poses[h.robot_id].latest()
+            if pose is None:
+                continue
+            x, y = pose[0], pose[1]
+            self.events += 1
+            if not before[0] and h.holding_item and h.item_colour is not None:
+                tid = self.model.on_pickup(h.robot_id, msg.stamp, x, y, h.item_colour)
+                log.info("%s picked up %s at (%.2f, %.2f): track %s", h.robot_id, h.item_colour.value, x, y, tid)
+            elif before[0] and h.holding_item and h.item_colour is not None and before[1] is not None:
+                from bus_schema.messages import Colour
+
+                tid = self.model.on_swap(h.robot_id, msg.stamp, x, y, Colour(before[1]), h.item_colour)
+                log.info("%s swapped %s for %s at (%.2f, %.2f): dropped track %s", h.robot_id, before[1],
+                         h.item_colour.value, x, y, tid)  # fmt: skip
+            elif before[0] and not h.holding_item and before[1] is not None:
+                from bus_schema.messages import Colour
+
+                tid = self.model.on_delivery(h.robot_id, msg.stamp, Colour(before[1]))
+                log.info("%s delivered %s: respawn predicted as track %s", h.robot_id, before[1], tid)
+
+    def on_fleet_state(self, msg: FleetState) -> None:
+        self.model.update_claims(msg.robot_id, msg.stamp, msg.want, msg.claimed)
+
+    def items_message(self, now: float) -> WorldItems:
+        grants = self.model.arbitrate(now)
+        items = [
+            WorldItem(
+                item_id=t.track_id, colour=t.colour, value=t.value,
+                x=min(max(t.x, -9.9), 9.9), y=min(max(t.y, -9.9), 9.9),
+                sigma=min(max(t.sigma, self.model.params.sigma_floor), 9.9), observations=t.observations,
+                last_seen=max(t.last_seen, 0.0), cluster_x=t.cluster[0], cluster_y=t.cluster[1],
+                predicted=t.predicted, claimed_by=grants.get(t.track_id),
+            )
+            for t in self.model.snapshot()[:512]
+        ]  # fmt: skip
+        return WorldItems(stamp=now, items=items)
+
+    def coverage_message(self, now: float) -> WorldCoverage | None:
+        cov = self.model.coverage
+        if cov is None:
+            return None
+        return WorldCoverage(
+            stamp=now, origin_x=cov.origin[0], origin_y=cov.origin[1], resolution=cov.resolution,
+            width=cov.width, height=cov.height, age=cov.ages(now),
+        )  # fmt: skip
+
+
+async def run_world_model(bus: Bus, settings: WorldModelSettings, stop: asyncio.Event) -> None:
+    if settings.strategy != "fleet":
+        log.info("strategy %s does not use the shared world model: idle", settings.strategy)
+        await stop.wait()
+        return
+    service = WorldModelService(bus, settings)
+    detections = {r: bus.reliable(keys.items(r), ItemList, maxsize=64) for r in service.robots}
+    for r in service.robots:
+        bus.latest(keys.pose(r), RobotPose).on_update.append(lambda env, r=r: service.on_pose(r, env))  # type: ignore[misc]
+    holders = bus.reliable(keys.ITEM_HOLDERS, ItemHolders, maxsize=256)
+    fleet = bus.reliable(keys.ALL_FLEET_STATES, FleetState, maxsize=256)
+    clock = Clock(bus, participant="world_model")
+    log.info("world model up for %d robot(s); waiting for the clock", settings.robots)
+    await clock.wait_started()
+    next_coverage = 0.0
+    next_stats = STATS_PERIOD
+    async for now in clock.every(PERIOD):
+        if stop.is_set():
+            break
+        while (env := holders.get_nowait()) is not None:
+            service.on_holders(env.msg)
+        for r, sub in detections.items():
+            got = False
+            while (frame := sub.get_nowait()) is not None:
+                service.on_detections(r, frame.msg, now)
+                got = True
+            if not got and service.pending[r]:
+                service.pending[r], old = [], service.pending[r]
+                for m in old:
+                    service.on_detections(r, m, now)
+        while (fenv := fleet.get_nowait()) is not None:
+            service.on_fleet_state(fenv.msg)
+        bus.publish(keys.WORLD_ITEMS, service.items_message(now))
+        if now >= next_coverage:
+            msg = service.coverage_message(now)
+            if msg is not None:
+                bus.publish(keys.WORLD_COVERAGE, msg)
+            next_coverage = now + COVERAGE_PERIOD
+        if now >= next_stats:
+            next_stats = now + STATS_PERIOD
+            tracks = service.model.snapshot()
+            log.info("%d frames, %d events, %d tracks (%d predicted), %d grants", service.frames, service.events,
+                     len(tracks), sum(t.predicted for t in tracks), len(service.model.grants))  # fmt: skip
