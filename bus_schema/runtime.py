@@ -55,7 +55,20 @@ async def serve_forever(
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
-    async with Bus.open(settings) as bus:
+    async with contextlib.AsyncExitStack() as stack:
+        # zenoh.open waits for the router without end (connect timeout -1). Should the router
+        # never come (the runner and its router died), a stop signal must still end the
+        # process: the opening thread cannot be cancelled and asyncio.run would wait for it at
+        # exit, so leave at once instead.
+        opening = asyncio.ensure_future(stack.enter_async_context(Bus.open(settings)))
+        waiting = asyncio.ensure_future(stop.wait())
+        await asyncio.wait({opening, waiting}, return_when=asyncio.FIRST_COMPLETED)
+        waiting.cancel()
+        if not opening.done():
+            log.warning("%s stopped before it reached a router; exiting", process)
+            logging.shutdown()
+            os._exit(0)
+        bus = opening.result()
         bus.declare_token(keys.alive(process))
         task: asyncio.Task[None] = asyncio.create_task(main(bus, stop), name=process)
         stopper = asyncio.create_task(stop.wait())

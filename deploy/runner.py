@@ -116,6 +116,9 @@ class Child:
     started_at: float = 0.0  # time.monotonic() of the current start
     exit_codes: list[int] = field(default_factory=list)
     pids: list[int] = field(default_factory=list)  # of every start, for leak checks
+    # One (exited_at, restarted_at) pair of time.monotonic() [s] per restart, so fault tests
+    # and `auro chaos` can measure restart latency from the runner's own records.
+    restart_times: list[tuple[float, float]] = field(default_factory=list)
 
     @property
     def name(self) -> str:
@@ -242,6 +245,7 @@ class Runner:
         while True:
             assert child.proc is not None
             code = await child.proc.wait()
+            exited_at = time.monotonic()
             child.exit_codes.append(code)
             # Whatever the leader left in its group (a stray grandchild) goes with it.
             self._kill_group(child, signal.SIGKILL)
@@ -260,6 +264,9 @@ class Runner:
                 return
             await self._spawn(child)
             child.restarts += 1
+            child.restart_times.append((exited_at, child.started_at))
+            assert child.proc is not None
+            log.info("restarted %s (pid %d) %.3f s after it exited", child.name, child.proc.pid, child.started_at - exited_at)
 
     def _start_supervising(self, child: Child) -> None:
         self._supervisors.append(asyncio.create_task(self._supervise(child), name=f"supervise-{child.name}"))
