@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from typing import Any, Generic, TypeVar
 
 import zenoh
+import zenoh.ext
 from pydantic import BaseModel
 
 from bus_schema import keys
@@ -252,6 +253,7 @@ class Bus:
         self.loop = asyncio.get_running_loop()
         self.rejections = RateLimitedLog(logging.getLogger("auro.bus.rejected"))
         self._publishers: dict[str, zenoh.Publisher] = {}
+        self._kept: dict[str, zenoh.ext.AdvancedPublisher] = {}  # publish_kept's, with a cache
         self._declared: list[Any] = []
         self._tasks: set[asyncio.Task[None]] = set()
         self._closed = False
@@ -286,6 +288,26 @@ class Bus:
             self._publishers[rel] = publisher
         publisher.put(encode(message))
 
+    def publish_kept(self, rel: str, message: BaseModel, history: int) -> None:
+        """Publish `message` on `rel` through a zenoh-ext AdvancedPublisher that keeps the last
+        `history` samples, so a `reliable(..., history=...)` subscriber that (re)starts late or
+        loses the router for a while recovers every sample it missed (used for the item log)."""
+        if self._closed:
+            return
+        publisher = self._kept.get(rel)
+        if publisher is None:
+            publisher = zenoh.ext.declare_advanced_publisher(
+                self.session,
+                self.key(rel),
+                encoding=ENCODING,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                cache=zenoh.ext.CacheConfig(max_samples=history),
+                sample_miss_detection=zenoh.ext.MissDetectionConfig(heartbeat=0.5, sporadic_heartbeat=None),
+                publisher_detection=True,
+            )
+            self._kept[rel] = publisher
+        publisher.put(encode(message))
+
     def put_raw(self, rel: str, payload: bytes, encoding: zenoh.Encoding = ENCODING) -> None:
         """Publish bytes as they are: for tools and fault tests, not for services."""
         self.session.put(self.key(rel), payload, encoding=encoding)
@@ -308,9 +330,22 @@ class Bus:
         self._declared.append(sub)
         return sub
 
-    def reliable(self, rel: str, message_type: type[M], maxsize: int = 1000) -> Reliable[M]:
+    def reliable(self, rel: str, message_type: type[M], maxsize: int = 1000, history: int = 0) -> Reliable[M]:
+        """A bounded queue of every message on `rel`. With `history` > 0 it is a zenoh-ext
+        AdvancedSubscriber: it first receives up to `history` cached samples of each
+        `publish_kept` publisher, and recovers samples missed while the router was away."""
         sub = Reliable(self, rel, message_type, maxsize)
-        sub._zsub = self.session.declare_subscriber(self.key(rel), self._hand_over(sub._on_payload))
+        if history > 0:
+            sub._zsub = zenoh.ext.declare_advanced_subscriber(
+                self.session,
+                self.key(rel),
+                self._hand_over(sub._on_payload),
+                history=zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=history),
+                recovery=zenoh.ext.RecoveryConfig(periodic_queries=None, heartbeat=True),
+                subscriber_detection=True,
+            )
+        else:
+            sub._zsub = self.session.declare_subscriber(self.key(rel), self._hand_over(sub._on_payload))
         self._declared.append(sub)
         return sub
 
@@ -463,4 +498,7 @@ class Bus:
         for publisher in self._publishers.values():
             with contextlib.suppress(Exception):
                 publisher.undeclare()  # type: ignore[no-untyped-call]
+        for kept in self._kept.values():
+            with contextlib.suppress(Exception):
+                kept.undeclare()  # type: ignore[no-untyped-call]
         await asyncio.to_thread(self.session.close)

@@ -54,6 +54,8 @@ ODOM_RATE = 50.0  # [Hz]
 TRUTH_RATE = 10.0  # [Hz]
 MISSION_PERIOD = 1.0  # [sim s]
 WAIT_POLL = 0.02  # [wall s] re-check period while the pace gate holds the clock
+REJOIN_TIMEOUT = 5.0  # [wall s] to wait for paced participants to rejoin a restarted router
+ITEM_LOG_HISTORY_MAX = 100_000  # item logs kept for late / reconnecting loggers (10 Hz: ~2.8 h)
 
 
 @dataclass(frozen=True)
@@ -168,6 +170,9 @@ class Publisher:
         self._item_keys = {r: keys.items(r) for r in sim.robot_ids}
         self._camera_keys = {r: keys.camera(r) for r in sim.robot_ids}
         self._speed = settings.speed or 0.0
+        # Every item log of the mission stays in the publisher's cache, so a logger restarted
+        # mid-mission (or cut off by a router restart) recovers the rows it missed.
+        self._log_history = min(int(settings.duration / world.ITEM_RULE_PERIOD) + 16, ITEM_LOG_HISTORY_MAX)
 
     def clock(self) -> None:
         # Every step: skip validation, the stamp is ours and finite by construction.
@@ -245,7 +250,7 @@ class Publisher:
         self.bus.publish(keys.ITEM_HOLDERS, ItemHolders(stamp=stamp, data=holders))
         t = rules.tally
         r, g, b = COLOUR_ORDER
-        self.bus.publish(
+        self.bus.publish_kept(
             keys.ITEM_LOG,
             ItemLog(
                 stamp=stamp,
@@ -258,6 +263,7 @@ class Publisher:
                 blue_value=t.values[b],
                 total_value=t.total_value,
             ),
+            self._log_history,
         )
 
     def truth(self) -> None:
@@ -420,10 +426,39 @@ async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Eve
     end_step = round(settings.duration / settings.dt)
     wall_start = time.monotonic()
     blocked_logged = 0.0
+    # A client that loses its router keeps stepping in a void: nothing it publishes arrives and
+    # the paced participants' tokens vanish, so the world would run ahead unpaced with robots
+    # stopped. Instead the clock holds until the router is back and the participants rejoin.
+    watch_router = bool(bus.session.info.routers_zid())
+    router_lost_at: float | None = None
+    recent_live: list[tuple[float, int]] = []  # (wall [s], live paced participants), last 3 s
     while sim.steps < end_step and not stop.is_set():
+        if watch_router and not bus.session.info.routers_zid():
+            if router_lost_at is None:
+                router_lost_at = time.monotonic()
+                log.warning("lost the router at sim %.2f s; holding sim time until it is back", sim.time)
+            await asyncio.sleep(WAIT_POLL)
+            continue
+        if router_lost_at is not None:
+            expected = max((n for _, n in recent_live), default=0)
+
+            def rejoined(tokens: set[str], n: int = expected) -> bool:
+                return len(tokens) >= n
+
+            try:
+                await pace_alive.wait_for(rejoined, REJOIN_TIMEOUT)
+            except TimeoutError:
+                log.warning("only %d of %d paced participants rejoined after %.0f s", len(pace_alive.tokens), expected,
+                            REJOIN_TIMEOUT)  # fmt: skip
+            log.warning("router back after %.2f s wall; resuming at sim %.2f s", time.monotonic() - router_lost_at, sim.time)
+            router_lost_at = None
+            recent_live.clear()
         target = round((sim.steps + 1) * settings.dt, 9)
         now_wall = time.monotonic()
         live = [participant_name(k) for k in pace_alive.tokens]
+        recent_live.append((now_wall, len(live)))
+        if now_wall - recent_live[0][0] > 3.0:
+            del recent_live[: len(recent_live) // 2]
         decision = gate.decide(target, live, acks, now_wall)
         for name in decision.skipped:
             log.warning("paced participant %s stalled for %.1f s at sim %.2f s; skipping it until it acks", name,

@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 from bus_schema import keys
-from bus_schema.bus import Bus
+from bus_schema.bus import Bus, RateLimitedLog
 from bus_schema.messages import ItemLog
 from bus_schema.runtime import run, setup_logging
 from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_from_args
@@ -17,13 +17,28 @@ from services.logger.csvlog import CsvLog
 
 PROCESS = "logger"
 log = logging.getLogger("auro.logger")
+HISTORY = 100_000  # cached item logs to ask the simulator for after a (re)start (10 Hz: ~2.8 h)
 
 
 async def record(bus: Bus, out: Path, stop: asyncio.Event) -> None:
-    """Append a row to out/log.csv for every item_log message until `stop` is set."""
-    sub = bus.reliable(keys.ITEM_LOG, ItemLog, maxsize=10_000)
+    """Append a row to out/log.csv for every item_log message until `stop` is set.
+
+    The subscription asks for the simulator's cached item logs, so a logger restarted mid-mission
+    (or cut off by a router restart) writes the rows it missed; rows already in the file are
+    skipped, implausible messages are logged (rate-limited) and dropped.
+    """
+    sub = bus.reliable(keys.ITEM_LOG, ItemLog, maxsize=HISTORY, history=HISTORY)
+    refused = RateLimitedLog(log)
     with CsvLog(out / "log.csv") as csv:
         log.info("logging %s to %s", keys.ITEM_LOG, csv.path)
+
+        def write(msg: ItemLog) -> None:
+            why = csv.skip_reason(msg)
+            if why is None:
+                csv.append(msg)
+            elif why != "logged":
+                refused.warning("implausible", "dropped item log at sim %.3f s: %s", msg.stamp, why)
+
         try:
             while not stop.is_set():
                 try:
@@ -31,11 +46,11 @@ async def record(bus: Bus, out: Path, stop: asyncio.Event) -> None:
                 except TimeoutError:
                     csv.sync()
                     continue
-                csv.append(env.msg)
+                write(env.msg)
         finally:
             # On stop (the runtime cancels this task) write what already arrived, then close.
             while (queued := sub.get_nowait()) is not None:
-                csv.append(queued.msg)
+                write(queued.msg)
 
 
 def parse_args(argv: list[str] | None) -> tuple[Path, ZenohSettings]:

@@ -7,6 +7,10 @@ so it is moved to `<name>.torn` (kept for inspection, never silently lost) and c
 before appending, which keeps every line of the CSV a whole row. Rows are flushed one by one;
 fsync runs at most every `fsync_period` seconds of wall time (durability against power loss is
 a wall-clock matter, unlike everything that happens in the mission) and on close.
+
+A restarted logger also receives the simulator's cached item logs again (zenoh-ext history, so
+the rows it missed while down are written): `skip_reason` tells those already in the file (older
+than the last row, or equal to the trailing rows) and implausible messages from new ones.
 """
 
 from __future__ import annotations
@@ -39,6 +43,33 @@ def format_row(counter: int, msg: ItemLog) -> str:
     )
 
 
+_STAMP_EPS = 5e-4  # [s] rows keep the stamp to 1 ms
+
+
+def _row_key(msg: ItemLog) -> tuple[int, ...]:
+    return (msg.red_count, msg.green_count, msg.blue_count, msg.total_count,
+            msg.red_value, msg.green_value, msg.blue_value, msg.total_value)  # fmt: skip
+
+
+def _tail(lines: list[str]) -> tuple[float | None, tuple[int, ...] | None, int]:
+    """Stamp and values of the last complete row, and how many trailing rows repeat them."""
+    stamp: float | None = None
+    values: tuple[int, ...] | None = None
+    repeats = 0
+    for line in reversed(lines):
+        fields = line.strip().split(",")
+        try:
+            row_values, row_stamp = tuple(int(v) for v in fields[1:9]), float(fields[9])
+        except (ValueError, IndexError):
+            continue
+        if stamp is None:
+            stamp, values = row_stamp, row_values
+        elif abs(row_stamp - stamp) > _STAMP_EPS or row_values != values:
+            break
+        repeats += 1
+    return stamp, values, repeats
+
+
 def _last_counter(lines: list[str]) -> int:
     """The counter of the last complete row (0 when there is none)."""
     for line in reversed(lines):
@@ -56,6 +87,9 @@ class CsvLog:
         self.fsync_period = fsync_period  # wall [s]
         self.counter = 0  # counter of the last row written
         self.torn: str | None = None  # fragment recovered on open, if any
+        self.last_stamp: float | None = None  # sim time of the last row [s]
+        self._last_values: tuple[int, ...] | None = None
+        self._replayed = 0  # trailing rows of a recovered file that a history replay repeats
         self._file: IO[str] | None = None
         self._last_fsync = 0.0
         self._dirty = False
@@ -92,8 +126,25 @@ class CsvLog:
         if lines[0].strip() != HEADER:
             raise LogFormatError(f"{self.path} does not start with the item log header {HEADER!r}")
         self.counter = _last_counter(lines[1:])
+        self.last_stamp, self._last_values, self._replayed = _tail(lines[1:])
         log.info("appending to %s after row %d", self.path, self.counter)
         return False
+
+    def skip_reason(self, msg: ItemLog) -> str | None:
+        """Why `msg` must not become a row (None: append it). "logged" means the file already
+        holds it (a history replay after a restart); anything else is an implausible message."""
+        if msg.total_count != msg.red_count + msg.green_count + msg.blue_count:
+            return f"total_count {msg.total_count} is not the sum of the colour counts"
+        if msg.total_value != msg.red_value + msg.green_value + msg.blue_value:
+            return f"total_value {msg.total_value} is not the sum of the colour values"
+        if self.last_stamp is None:
+            return None
+        if msg.stamp < self.last_stamp - _STAMP_EPS:
+            return "logged"
+        if self._replayed and abs(msg.stamp - self.last_stamp) <= _STAMP_EPS and _row_key(msg) == self._last_values:
+            self._replayed -= 1
+            return "logged"
+        return None
 
     def append(self, msg: ItemLog) -> str:
         """Write one row for `msg` and flush it; returns the row."""
@@ -101,6 +152,7 @@ class CsvLog:
             raise RuntimeError("CsvLog.append before open")
         self.counter += 1
         row = format_row(self.counter, msg)
+        self.last_stamp, self._last_values, self._replayed = round(msg.stamp, 3), _row_key(msg), 0
         self._file.write(row + "\n")
         self._file.flush()
         self._dirty = True
