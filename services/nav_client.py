@@ -5,6 +5,9 @@ publishes `{robot}/nav/feedback` and `{robot}/nav/status` (ACTIVE, then one fina
 ABORTED / CANCELED) and answers cancels on `{robot}/nav/cancel`. Status arrives on a reliable
 subscription so the final status of a goal is never skipped; feedback is latest-only. Everything
 is filtered by goal_id, so late messages about an older goal never leak into the current one.
+When the navigator's liveliness token goes away (it died, or the router restarts) every goal it
+had accepted ends ABORTED at once: a restarted navigator knows nothing of them, and waiting for
+the navigation timeout would stall the robot for tens of seconds.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from bus_schema.messages import (
     NavFeedback,
     NavGoal,
     NavGoalResponse,
+    NavReason,
     NavState,
     NavStatus,
 )
@@ -45,6 +49,9 @@ class NavClient:
         self._status_sub = bus.reliable(keys.nav_status(robot), NavStatus, maxsize=256)
         self._feedback_sub = bus.latest(keys.nav_feedback(robot), NavFeedback)
         self._feedback_sub.on_update.append(self._on_feedback)
+        self._open: set[str] = set()  # goals accepted and not yet final
+        self._navigator = bus.alive(keys.alive(f"nav_planner-{robot}"))
+        self._navigator.listeners.append(self._on_navigator)
 
     # --- ids and bookkeeping -----------------------------------------------------------------
 
@@ -62,10 +69,21 @@ class NavClient:
     def _on_feedback(self, env: Envelope[NavFeedback]) -> None:
         self._remember(self._feedback, env.msg.goal_id, env.msg)
 
+    def _on_navigator(self, key: str, alive: bool) -> None:
+        del key
+        if alive or not self._open:
+            return
+        stamp = max((m.stamp for m in self._feedback.values()), default=0.0)
+        for goal_id in sorted(self._open):
+            self._ingest(NavStatus(stamp=stamp, goal_id=goal_id, state=NavState.ABORTED, reason=NavReason.NONE,
+                                   detail="navigator lost (its liveliness token went away)"))  # fmt: skip
+
     def _ingest(self, status: NavStatus) -> None:
         known = self._status.get(status.goal_id)
         if known is not None and known.state in TERMINAL:
             return  # a final status is sticky: a late ACTIVE for an ended goal is ignored
+        if status.state in TERMINAL:
+            self._open.discard(status.goal_id)
         self._remember(self._status, status.goal_id, status)
         self._fresh.append(status)
 
@@ -91,6 +109,9 @@ class NavClient:
         response = await self.bus.query(keys.nav_goal(self.robot), goal, NavGoalResponse, timeout=self.goal_timeout)
         if response.goal_id != goal.goal_id:
             return NavGoalResponse(goal_id=goal.goal_id, accepted=False, reason=f"navigator answered for {response.goal_id}")
+        known = self._status.get(goal.goal_id)
+        if response.accepted and (known is None or known.state not in TERMINAL):
+            self._open.add(goal.goal_id)
         return response
 
     async def cancel(self, goal_id: str | None) -> NavCancelResponse:
@@ -119,3 +140,4 @@ class NavClient:
     def close(self) -> None:
         self._status_sub.close()
         self._feedback_sub.close()
+        self._navigator.close()

@@ -46,6 +46,7 @@ from services.nav.odom_buffer import OdomBuffer
 log = logging.getLogger("auro.nav_planner")
 
 CONTROL_PERIOD = 0.05  # [sim s], Nav2's 20 Hz controller
+SCAN_MAX_AGE = 1.0  # no scan for this long (5 Hz lidar: 5 missed) and the robot is blind: stop [sim s]
 POSE_MAX_AGE = 5.0  # a map pose older than this no longer fixes map -> odom (odometry bridges the gap) [sim s]
 
 
@@ -104,6 +105,8 @@ class NavPlannerService:
         self.tracker = PoseTracker()
         self.robot = settings.robot
         self._scan: LaserScan | None = None
+        self._scan_stamp = -math.inf  # newest scan's stamp [s]
+        self._blind = False  # no fresh scan: the goal is held and the robot stopped
         self._k_cmd = keys.cmd_vel(self.robot)
         self._k_status = keys.nav_status(self.robot)
         self._k_feedback = keys.nav_feedback(self.robot)
@@ -115,6 +118,7 @@ class NavPlannerService:
 
     def on_scan(self, env: Envelope[LaserScan]) -> None:
         self._scan = env.msg
+        self._scan_stamp = max(self._scan_stamp, env.msg.stamp)
 
     def on_estop(self, env: Envelope[EStop]) -> None:
         if env.msg.engaged != self._estop:
@@ -195,7 +199,19 @@ class NavPlannerService:
     def tick(self, now: float) -> None:
         self._feed_scan()
         pose, stamp = self.tracker.pose(now)
-        res = self.nav.step(now, pose, stamp, self._estop)
+        # Without fresh scans the costmap and collision check are stale: hold the goal and stop
+        # the robot the way the e-stop does, and say so (the e-stop's own notes would mislead).
+        blind = now - self._scan_stamp > SCAN_MAX_AGE
+        if blind != self._blind:
+            self._blind = blind
+            if blind:
+                since = "yet" if self._scan_stamp == -math.inf else f"for {now - self._scan_stamp:.1f} s of sim time"
+                log.warning("no scan %s: robot stopped, goal held", since)
+            else:
+                log.warning("scans are back: resuming")
+        res = self.nav.step(now, pose, stamp, self._estop or blind)
+        if blind and not self._estop:
+            res.notes = [n for n in res.notes if not n.startswith("e-stop")]
         self._publish(res)
         self.ticks += 1
 
