@@ -1,0 +1,147 @@
+"""Unit tests of the fleet strategy's state machine on a fake clock: claims before chasing,
+approach corrected by fresh detections, a missed pickup noticed and searched for."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import pytest
+from test_fleet_world_model import detect
+
+from bus_schema.messages import (
+    Colour,
+    FleetState,
+    ItemHolder,
+    ItemHolders,
+    ItemList,
+    NavState,
+    RobotPose,
+    WorldItem,
+    WorldItems,
+)
+from services.controller.fleet import FleetStrategy, State
+from services.controller.fleet_plan import Explorer
+from services.controller.strategy import Action, Event, GoalResponse, NavResult, Publish, SendGoal, Snapshot, StrategyContext
+from services.world_model.fusion import Coverage
+
+
+@pytest.fixture(scope="module")
+def explorer() -> Explorer:
+    return Explorer(*Coverage().centres())
+
+
+class Harness:
+    """Drives a FleetStrategy 10 ms per step with a shared map the test controls."""
+
+    def __init__(self, explorer: Explorer) -> None:
+        self.fleet = FleetStrategy(StrategyContext("robot1", robots=2, nonce="t"), explorer=explorer)
+        self.now = 1.0
+        self.pose = (-1.5, 0.0, 0.0)
+        self.map: list[WorldItem] = []
+        self.holding = False
+        self.seen: list[tuple[float, float, Colour]] = []  # true items the camera reports
+        self.state: FleetState | None = None  # newest FleetState robot1 published
+        self.last: list[Action] = []
+
+    def world(self, item_id: int, colour: Colour, x: float, y: float, claimed_by: str | None = None) -> None:
+        value = {Colour.RED: 5, Colour.GREEN: 10, Colour.BLUE: 15}[colour]
+        self.map = [i for i in self.map if i.item_id != item_id] + [
+            WorldItem(item_id=item_id, colour=colour, value=value, x=x, y=y, sigma=0.05, observations=3, last_seen=1.0,
+                      cluster_x=float(round(x)), cluster_y=float(round(y)), claimed_by=claimed_by)
+        ]  # fmt: skip
+
+    def grant_wanted(self) -> None:
+        """Play the world model: grant whatever robot1 wants and nobody else holds."""
+        if self.state is not None:
+            for tid in self.state.want:
+                old = next(i for i in self.map if i.item_id == tid)
+                if old.claimed_by is None:
+                    self.world(tid, old.colour, old.x, old.y, "robot1")
+
+    def published(self) -> list[FleetState]:
+        return [a.message for a in self.last if isinstance(a, Publish) and isinstance(a.message, FleetState)]
+
+    def step(self, *events: Event) -> list[Action]:
+        self.now = round(self.now + 0.01, 6)
+        x, y, yaw = self.pose
+        extras = {
+            "world": {"world/items": WorldItems(stamp=self.now, items=self.map)},
+            "holders": {"item_holders": ItemHolders(stamp=self.now, data=[
+                ItemHolder(robot_id="robot1", holding_item=self.holding,
+                           item_colour=Colour.BLUE if self.holding else None, item_value=15 if self.holding else 0)])},
+        }  # fmt: skip
+        frame = ItemList(stamp=self.now, items=detect(self.pose, self.seen)) if self.seen else None
+        snap = Snapshot(self.now, RobotPose(stamp=self.now, x=x, y=y, yaw=yaw), frame, self.holding, None, events, extras)
+        self.last = self.fleet.step(snap)
+        for a in self.published():
+            self.state = a
+        return self.last
+
+    def run(self, steps: int, *first: Event) -> list[Action]:
+        out = list(self.step(*first))
+        for _ in range(steps - 1):
+            self.grant_wanted()
+            out += self.step()
+        return out
+
+
+def goals(actions: Sequence[Action]) -> list[SendGoal]:
+    return [a for a in actions if isinstance(a, SendGoal)]
+
+
+class TestClaims:
+    def test_chases_only_after_the_grant(self, explorer: Explorer) -> None:
+        """The robot asks for the item and sends no item goal until the map says it is its own."""
+        h = Harness(explorer)
+        h.world(7, Colour.BLUE, 0.0, 0.0)
+        acts = h.step() + h.step()
+        assert h.fleet.state == State.CLAIM.value
+        assert not [g for g in goals(acts) if g.goal.behaviour == "ITEM"]
+        states = [a.message for a in acts if isinstance(a, Publish) and isinstance(a.message, FleetState)]
+        assert any(s.want == [7] and s.claimed == [] for s in states)
+        h.grant_wanted()
+        acts = h.step()
+        assert h.fleet.state == State.APPROACH.value
+        (goal,) = goals(acts)
+        assert (goal.goal.x, goal.goal.y) == pytest.approx((0.0, 0.0))
+        assert any(s.claimed == [7] for s in h.published())
+
+    def test_an_item_claimed_by_another_robot_is_left_alone(self, explorer: Explorer) -> None:
+        """Another robot's grant takes the item out of this robot's options."""
+        h = Harness(explorer)
+        h.world(7, Colour.BLUE, 0.0, 0.0, claimed_by="robot2")
+        acts = h.run(5)
+        assert h.fleet.state == State.EXPLORE.value
+        assert all(g.goal.behaviour == "EXPLORE" for g in goals(acts))
+
+
+class TestApproach:
+    def test_fresh_detections_move_the_goal_onto_the_item(self, explorer: Explorer) -> None:
+        """The map says (0, 0), the camera sees the item at (0, 0.2): the goal is re-sent there."""
+        h = Harness(explorer)
+        h.world(7, Colour.BLUE, 0.0, 0.0)
+        h.run(5)
+        assert h.fleet.state == State.APPROACH.value
+        h.seen = [(0.0, 0.2, Colour.BLUE)]
+        acts = h.run(60)
+        last = goals(acts)[-1].goal
+        assert math.hypot(last.x - 0.0, last.y - 0.2) < 0.04
+        assert last.xy_tolerance < 0.15  # ends within pickup range of the origin
+
+
+class TestMissedPickup:
+    def test_arriving_without_the_item_searches_then_gives_up(self, explorer: Explorer) -> None:
+        """Goal reached, not holding: it backs off to look again, and after its tries leaves the item."""
+        h = Harness(explorer)
+        h.world(7, Colour.BLUE, 0.0, 0.0)
+        acts = h.run(5)
+        assert h.fleet.state == State.APPROACH.value
+        for _ in range(h.fleet.params.search_tries + 1):
+            goal = goals(acts)[-1].goal
+            acts = h.run(60, GoalResponse(goal.goal_id, True), NavResult(goal.goal_id, NavState.SUCCEEDED))
+            if h.fleet.state != State.SEARCH.value:
+                break
+            assert goals(acts)[-1].goal.behaviour == "SEARCH"
+        assert h.fleet.state in {State.EXPLORE.value, State.DECIDE.value}
+        assert h.fleet.excluded.get(7, 0.0) > h.now
