@@ -96,3 +96,13 @@ def finite_speed(text: str) -> str:
     if value == "max":
         raise argparse.ArgumentTypeError("must be a finite real-time factor such as 1 (the comparison is against max)")
     return value
+
+
+def non_negative(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not math.isfinite(value) or value < 0:
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
+    return value

@@ -22,6 +22,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from deploy import procfile
 from deploy.bench import args as a
 from deploy.bench import launch, probe
 from deploy.bench.launch import MissionSpec, PortPool
@@ -117,8 +118,21 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     )  # fmt: skip
     p.add_argument("--repeats", type=a.count(1, 20), default=1, help="how many --speed max runs (default %(default)s)")
     p.add_argument("--tolerance", type=a.positive_seconds, default=0.5, help="event timings closer than this match [s]")
+    p.add_argument(
+        "--sim-lag", type=a.non_negative, default=None,
+        help="run the simulator with this pacing lag [sim s] (default: its own, 0.05; 0 is exact lock step)",
+    )  # fmt: skip
     p.add_argument("--out", type=Path, default=Path("out/speed-check"), help="output folder (default %(default)s)")
     p.set_defaults(func=cmd_speed_check, subparser=p)
+
+
+def procfile_with_lag(source: Path, lag: float) -> str:
+    """`source`'s text with `--lag LAG` appended to the simulator entry (the pacing bound)."""
+    lines = [
+        f"{line} --lag {lag:g}" if line.startswith("simulator:") else line
+        for line in source.read_text(encoding="utf-8").splitlines()
+    ]
+    return "\n".join(lines) + "\n"
 
 
 async def _run(specs: Sequence[MissionSpec]) -> list[launch.Outcome]:
@@ -157,13 +171,19 @@ def cmd_speed_check(args: argparse.Namespace, parser: argparse.ArgumentParser) -
     slow = args.slow_speed or ("1" if args.duration <= LONG_MISSION else "4")
     names = [f"speed{slow}"] + [f"max{i + 1}" for i in range(args.repeats)]
     speeds = [slow] + ["max"] * args.repeats
+    extra: tuple[str, ...] = ()
+    if args.sim_lag is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        custom = out / "Procfile"
+        custom.write_text(procfile_with_lag(procfile.DEFAULT_PROCFILE, args.sim_lag), encoding="utf-8")
+        extra = ("--procfile", str(custom))
     specs = [
-        MissionSpec(n, out / "runs" / n, args.robots, args.seed, args.duration, args.strategy, s)
+        MissionSpec(n, out / "runs" / n, args.robots, args.seed, args.duration, args.strategy, s, extra=extra)
         for n, s in zip(names, speeds, strict=True)
     ]
     print(
         f"speed-check: {args.robots} robot(s), seed {args.seed}, {args.duration:g} sim s, strategy {args.strategy}: "
-        f"--speed {slow} vs max x{args.repeats}"
+        f"--speed {slow} vs max x{args.repeats}" + (f", simulator --lag {args.sim_lag:g}" if args.sim_lag is not None else "")
     )
     try:
         outcomes = asyncio.run(_run(specs))
