@@ -58,22 +58,22 @@ class TestAllocation:
         """No bonus when too little time is left to come back; less once dear items sit near home."""
         blue = item(2, Colour.BLUE, 2.0, 0.0)
         near = (-2.0, 0.0)
-        full = upgrade_bonus(near, blue, 5, [blue], 300.0, 40.0, P)
+        full = upgrade_bonus(near, blue, 5, [blue], remaining=300.0, duration=40.0, p=P)
         assert full > 0
-        assert upgrade_bonus(near, blue, 5, [blue], 45.0, 40.0, P) == 0.0
+        assert upgrade_bonus(near, blue, 5, [blue], remaining=45.0, duration=40.0, p=P) == 0.0
         crowded = [blue] + [item(10 + k, Colour.BLUE, -2.0, 0.1 * k) for k in range(3)]
-        assert upgrade_bonus(near, blue, 5, crowded, 300.0, 40.0, P) < full
+        assert upgrade_bonus(near, blue, 5, crowded, remaining=300.0, duration=40.0, p=P) < full
         assert round_trip(near, P) < round_trip(blue.cluster, P)
 
     def test_holding_a_cheap_item_next_to_a_dear_one_swaps_first(self) -> None:
         """Holding a red beside a blue, swapping beats driving the red home."""
         blue = item(2, Colour.BLUE, 1.0, 0.0)
-        best = options_holding((0.7, 0.0), 5, Colour.RED, (-2.0, 0.0), [blue], 300.0, 0.3, P)[0]
+        best = options_holding((0.7, 0.0), 5, Colour.RED, (-2.0, 0.0), [blue], remaining=300.0, rate=0.3, p=P)[0]
         assert best.kind == "SWAP" and best.ids == (2,)
 
     def test_holding_the_dearest_colour_goes_home(self) -> None:
         """Nothing beats a held blue: no swap is ever proposed."""
-        opts = options_holding((0.0, 0.0), 15, Colour.BLUE, None, [item(1, Colour.RED, 0.2, 0.0)], 300.0, 0.3, P)
+        opts = options_holding((0.0, 0.0), 15, Colour.BLUE, None, [item(1, Colour.RED, 0.2, 0.0)], remaining=300.0, rate=0.3, p=P)
         assert [o.kind for o in opts] == ["HOME"]
 
     def test_nothing_is_planned_that_cannot_finish_in_time(self) -> None:

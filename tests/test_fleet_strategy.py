@@ -7,6 +7,7 @@ import math
 from collections.abc import Sequence
 
 import pytest
+from pydantic import BaseModel
 from test_fleet_world_model import detect
 
 from bus_schema.messages import (
@@ -65,7 +66,7 @@ class Harness:
     def step(self, *events: Event) -> list[Action]:
         self.now = round(self.now + 0.01, 6)
         x, y, yaw = self.pose
-        extras = {
+        extras: dict[str, dict[str, BaseModel]] = {
             "world": {"world/items": WorldItems(stamp=self.now, items=self.map)},
             "holders": {"item_holders": ItemHolders(stamp=self.now, data=[
                 ItemHolder(robot_id="robot1", holding_item=self.holding,

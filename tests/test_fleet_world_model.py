@@ -29,9 +29,7 @@ def detect(pose: Pose, items: list[tuple[float, float, Colour]]) -> list[Item]:
     )
     centres = np.array([[ix, iy, world.ITEM_Z] for ix, iy, _ in items])
     colours = [c for _, _, c in items]
-    found = detection.resolve_overlaps(
-        detection.project_spheres(cam, centres, world.ITEM_DIAMETER / 2, colours, min_radius=1.0)
-    )
+    found = detection.resolve_overlaps(detection.project_spheres(cam, centres, world.ITEM_DIAMETER / 2, colours, min_radius=1.0))
     return [Item(x=d.x, y=d.y, diameter=d.diameter, colour=d.colour, value=d.value) for d in found]
 
 
@@ -166,7 +164,7 @@ class TestEvents:
         blue = next(t for t in model.snapshot() if t.colour is Colour.BLUE)
         assert blue.cluster == (2.0, 0.0)
         model.on_pickup("robot1", 2.0, -2.0, 1.0, Colour.RED)
-        dropped = model.on_swap("robot1", 3.0, 1.78, 0.22, Colour.RED, Colour.BLUE)
+        dropped = model.on_swap("robot1", 3.0, 1.78, 0.22, dropped=Colour.RED, picked=Colour.BLUE)
         (red,) = model.snapshot()
         assert red.track_id == dropped and red.colour is Colour.RED and red.cluster == (2.0, 0.0)
         ghost_id = model.on_delivery("robot1", 4.0, Colour.BLUE)

@@ -220,8 +220,7 @@ class FleetStrategy(Strategy):
             items = [i for i in self.world_items if self.granted.get(i.item_id) in (None, self.ctx.robot)]
         else:
             items = [
-                ItemView(t.track_id, t.colour, t.value, t.x, t.y, t.sigma, t.cluster, t.predicted)
-                for t in self.local.snapshot()
+                ItemView(t.track_id, t.colour, t.value, t.x, t.y, t.sigma, t.cluster, t.predicted) for t in self.local.snapshot()
             ]
         return [i for i in items if self.excluded.get(i.item_id, -math.inf) <= now]
 
@@ -277,7 +276,9 @@ class FleetStrategy(Strategy):
         pose = self.history.at(items.stamp)
         if pose is None:
             return []
-        self.local.observe(self.ctx.robot, items.stamp, pose, items.items, self._others_xy(), self.ctx.focal_length)
+        self.local.observe(
+            self.ctx.robot, items.stamp, pose, items.items, other_robots=self._others_xy(), f=self.ctx.focal_length
+        )
         return [(camera.measure(pose, item, self.ctx.focal_length), item.colour) for item in items.items]
 
     # --- the step ------------------------------------------------------------------------------
@@ -337,10 +338,12 @@ class FleetStrategy(Strategy):
             else:
                 self._replan(snap, actions, f"holding {colour.value}")
         elif before is not None and colour is not None:
-            self.local.on_swap(self.ctx.robot, snap.now, x, y, before, colour)
+            self.local.on_swap(self.ctx.robot, snap.now, x, y, dropped=before, picked=colour)
             t = self.target
             planned = t is not None and t.purpose == "swap" and t.colour == colour
-            actions.append(Log(f"swapped {before.value} for {colour.value} at ({x:.2f}, {y:.2f}){'' if planned else ' (unplanned)'}"))
+            actions.append(
+                Log(f"swapped {before.value} for {colour.value} at ({x:.2f}, {y:.2f}){'' if planned else ' (unplanned)'}")
+            )
             self._replan(snap, actions, f"swapped for {colour.value}")
         elif before is not None and colour is None:
             self.local.on_delivery(self.ctx.robot, snap.now, before)
@@ -424,17 +427,18 @@ class FleetStrategy(Strategy):
                 self.rate = max(0.05, opts[0].score)
             return opts[0] if opts and opts[0].score >= p.min_rate else None
         value = {Colour.RED: 5, Colour.GREEN: 10, Colour.BLUE: 15}[self.holding]
-        opts = options_holding((pose.x, pose.y), value, self.holding, self.held_cluster, items, remaining, self.rate, p)
+        opts = options_holding(
+            (pose.x, pose.y), value, self.holding, self.held_cluster, items, remaining=remaining, rate=self.rate, p=p
+        )
         return opts[0] if opts else None
 
     def _decide(self, snap: Snapshot, actions: list[Action]) -> None:
         pose = snap.pose
         assert pose is not None
-        if self._remaining(snap.now) <= 0:
-            if self.holding is None:
-                self._cancel(actions)
-                self._go(State.PARKED, "mission time is up", actions)
-                return
+        if self._remaining(snap.now) <= 0 and self.holding is None:
+            self._cancel(actions)
+            self._go(State.PARKED, "mission time is up", actions)
+            return
         self.decisions += 1
         self.last_replan = snap.now
         best = self._best(snap)
@@ -489,7 +493,9 @@ class FleetStrategy(Strategy):
             if local is None:
                 self._replan(snap, actions, f"item {item_id} vanished")
                 return
-            item = ItemView(local.track_id, local.colour, local.value, local.x, local.y, local.sigma, local.cluster, local.predicted)
+            item = ItemView(
+                local.track_id, local.colour, local.value, local.x, local.y, local.sigma, local.cluster, local.predicted
+            )
         purpose = "swap" if self.holding is not None else "pickup"
         s = max(item.sigma, 0.05)
         self.target = _Target(item.item_id, item.colour, item.x, item.y, np.eye(2) * s * s, purpose, item.predicted)
@@ -557,11 +563,15 @@ class FleetStrategy(Strategy):
             moved = True
         elif self._map_fresh(snap.now):
             item = self._find(t.item_id)
-            if item is not None and not item.predicted and snap.now - t.own_seen > 1.0:
-                if math.hypot(item.x - t.x, item.y - t.y) > 0.01 or t.predicted:
-                    t.x, t.y, t.predicted = item.x, item.y, False
-                    t.cov = np.eye(2) * max(item.sigma, 0.02) ** 2
-                    moved = True
+            if (
+                item is not None
+                and not item.predicted
+                and snap.now - t.own_seen > 1.0
+                and (math.hypot(item.x - t.x, item.y - t.y) > 0.01 or t.predicted)
+            ):
+                t.x, t.y, t.predicted = item.x, item.y, False
+                t.cov = np.eye(2) * max(item.sigma, 0.02) ** 2
+                moved = True
         return moved
 
     def _approach(self, snap: Snapshot, frame: list[tuple[camera.Measurement, Colour]], actions: list[Action]) -> None:

@@ -104,6 +104,7 @@ def upgrade_bonus(
     dear: ItemView,
     cheap_value: int,
     items: Sequence[ItemView],
+    *,
     remaining: float,
     duration: float,
     p: PlanParams,
@@ -138,7 +139,7 @@ def options_free(
                 t = legs[j.item_id] + travel(j.x, j.y, k.x, k.y, p) + _extra(k, p) + to_home(k.x, k.y, p)
                 if t >= remaining:
                     continue
-                reward = k.value + upgrade_bonus(j.cluster, k, j.value, items, remaining, t, p)
+                reward = k.value + upgrade_bonus(j.cluster, k, j.value, items, remaining=remaining, duration=t, p=p)
                 out.append(Option("UPGRADE", (j.item_id, k.item_id), reward, t, reward / t))
     out.sort(key=lambda o: -o.score)
     return out
@@ -150,6 +151,7 @@ def options_holding(
     held_colour: Colour,
     held_cluster: tuple[float, float] | None,
     items: Sequence[ItemView],
+    *,
     remaining: float,
     rate: float,
     p: PlanParams,
@@ -164,7 +166,7 @@ def options_holding(
         t = travel(x, y, k.x, k.y, p) + _extra(k, p) + to_home(k.x, k.y, p)
         if t >= remaining:
             continue
-        bonus = upgrade_bonus(held_cluster, k, held_value, items, remaining, t, p) if held_cluster else 0.0
+        bonus = upgrade_bonus(held_cluster, k, held_value, items, remaining=remaining, duration=t, p=p) if held_cluster else 0.0
         reward = k.value + bonus
         out.append(Option("SWAP", (k.item_id,), reward, t, reward - rate * t))
     out.sort(key=lambda o: -o.score)
@@ -180,7 +182,10 @@ def home_lane(y: float, others: Sequence[float]) -> float:
     candidates = [want]
     for o in others:
         candidates += [o + LANE_SEPARATION, o - LANE_SEPARATION]
-    ok = [c for c in candidates if -HOME_Y_LIMIT <= c <= HOME_Y_LIMIT and all(abs(c - o) >= LANE_SEPARATION - 1e-9 for o in others)]
+    ok = [
+        c for c in candidates
+        if -HOME_Y_LIMIT <= c <= HOME_Y_LIMIT and all(abs(c - o) >= LANE_SEPARATION - 1e-9 for o in others)
+    ]  # fmt: skip
     return min(ok, key=lambda c: abs(c - want)) if ok else want
 
 

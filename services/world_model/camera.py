@@ -127,7 +127,7 @@ class Occlusion:
             return np.zeros(0, dtype=bool)
         dx, dy = x - cam[0], y - cam[1]
         d = np.hypot(dx, dy)
-        n = max(2, int(math.ceil(float(d.max()) / self.step)) + 1)
+        n = max(2, math.ceil(float(d.max()) / self.step) + 1)
         t = np.linspace(0.0, 1.0, n)[None, :] * np.maximum(d - stop_short, 0.0)[:, None]
         ux, uy = dx / np.maximum(d, 1e-9), dy / np.maximum(d, 1e-9)
         px = cam[0] + ux[:, None] * t

@@ -224,6 +224,7 @@ class WorldModel:
         stamp: float,
         pose: tuple[float, float, float],
         items: Sequence[Item],
+        *,
         other_robots: Sequence[tuple[float, float]] = (),
         f: float = world.FOCAL_LENGTH,
     ) -> list[int]:
@@ -390,7 +391,7 @@ class WorldModel:
         self._remove(track.track_id, f"picked up by {robot}")
         return track.track_id
 
-    def on_swap(self, robot: str, stamp: float, x: float, y: float, dropped: Colour, picked: Colour) -> int | None:
+    def on_swap(self, robot: str, stamp: float, x: float, y: float, *, dropped: Colour, picked: Colour) -> int | None:
         """`robot` at (x, y) swapped its `dropped` item for an item of `picked`: the dropped item
         takes the picked one's place and cluster; the held item keeps the dropped one's cluster."""
         claimed = self.claims.get(robot, RobotClaims(0.0)).claimed
@@ -434,8 +435,8 @@ class WorldModel:
             for tid in c.claimed:
                 listed.setdefault(tid, set()).add(r)
         for tid, robot in list(self.grants.items()):
-            c = self.claims.get(robot)
-            if tid not in self.tracks or robot in stale or c is None or (tid not in c.want and tid not in c.claimed):
+            held = self.claims.get(robot)
+            if tid not in self.tracks or robot in stale or held is None or (tid not in held.want and tid not in held.claimed):
                 del self.grants[tid]
         for robot, c in sorted(self.claims.items(), key=lambda rc: (rc[1].stamp, rc[0])):
             if robot in stale:

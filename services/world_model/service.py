@@ -21,6 +21,7 @@ from bus_schema import keys, world
 from bus_schema.bus import Bus, Envelope
 from bus_schema.clock import Clock
 from bus_schema.messages import (
+    Colour,
     FleetState,
     ItemHolders,
     ItemList,
@@ -86,7 +87,7 @@ class WorldModelService:
             pose = pose or self.poses[robot].at(frame.stamp, slack=0.05)
             if pose is None:
                 continue
-            self.model.observe(robot, frame.stamp, pose, frame.items, self._others(robot, frame.stamp))
+            self.model.observe(robot, frame.stamp, pose, frame.items, other_robots=self._others(robot, frame.stamp))
             self.frames += 1
         self.pending[robot] = keep
 
@@ -108,14 +109,10 @@ class WorldModelService:
                 tid = self.model.on_pickup(h.robot_id, msg.stamp, x, y, h.item_colour)
                 log.info("%s picked up %s at (%.2f, %.2f): track %s", h.robot_id, h.item_colour.value, x, y, tid)
             elif before[0] and h.holding_item and h.item_colour is not None and before[1] is not None:
-                from bus_schema.messages import Colour
-
-                tid = self.model.on_swap(h.robot_id, msg.stamp, x, y, Colour(before[1]), h.item_colour)
+                tid = self.model.on_swap(h.robot_id, msg.stamp, x, y, dropped=Colour(before[1]), picked=h.item_colour)
                 log.info("%s swapped %s for %s at (%.2f, %.2f): dropped track %s", h.robot_id, before[1],
                          h.item_colour.value, x, y, tid)  # fmt: skip
             elif before[0] and not h.holding_item and before[1] is not None:
-                from bus_schema.messages import Colour
-
                 tid = self.model.on_delivery(h.robot_id, msg.stamp, Colour(before[1]))
                 log.info("%s delivered %s: respawn predicted as track %s", h.robot_id, before[1], tid)
 
