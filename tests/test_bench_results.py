@@ -83,7 +83,7 @@ class TestLoading:
         with pytest.raises(results.RunError, match="does not exist"):
             results.load_run(tmp_path / "a")
         (tmp_path / "a" / "summary.json").write_text("{not json", encoding="utf-8")
-        with pytest.raises(results.RunError, match="summary.json"):
+        with pytest.raises(results.RunError, match=r"summary\.json"):
             results.load_run(tmp_path / "a")
 
     def test_partial_last_line_is_skipped(self, tmp_path: Path) -> None:
