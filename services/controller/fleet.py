@@ -582,8 +582,20 @@ class FleetStrategy(Strategy):
             self._go(State.DECIDE, "no target", actions)
             return
         if self._map_fresh(snap.now) and self._find(t.item_id) is None and snap.now - t.own_seen > 1.0:
-            self._replan(snap, actions, f"target #{t.item_id} is gone from the map")
-            return
+            heir = self._heir(t)
+            if heir is None:
+                self._replan(snap, actions, f"target #{t.item_id} is gone from the map")
+                return
+            # Re-identified (tracks merged, or a respawn confirmed under a new id): follow it.
+            actions.append(Log(f"target #{t.item_id} continues as #{heir.item_id}"))
+            self.want = [heir.item_id if i == t.item_id else i for i in self.want]
+            self.claimed = [i for i in self.claimed if i != t.item_id]
+            if self.option is not None:
+                ids = tuple(heir.item_id if i == t.item_id else i for i in self.option.ids)
+                self.option = Option(self.option.kind, ids, self.option.reward, self.option.duration, self.option.score)
+            t.item_id = heir.item_id
+            if self.granted.get(heir.item_id) == self.ctx.robot:
+                self.claimed.append(heir.item_id)
         if self._map_fresh(snap.now) and self.granted.get(t.item_id) not in (None, self.ctx.robot):
             self._replan(snap, actions, f"target #{t.item_id} granted to another robot")
             return
@@ -609,6 +621,16 @@ class FleetStrategy(Strategy):
             if best is not None and best.ids != self.option.ids and best.score > self.option.score * self.params.switch_gain:
                 self._cancel(actions)
                 self._replan(snap, actions, f"better option {best.kind} {best.ids} ({best.score:.2f} > {self.option.score:.2f})")
+
+    def _heir(self, t: _Target) -> ItemView | None:
+        """An unclaimed map item of the target's colour where the target was."""
+        radius = 0.8 if t.predicted else 0.25
+        near = [
+            i for i in self.world_items
+            if i.colour == t.colour and self.granted.get(i.item_id) in (None, self.ctx.robot)
+            and math.hypot(i.x - t.x, i.y - t.y) <= radius
+        ]  # fmt: skip
+        return min(near, key=lambda i: math.hypot(i.x - t.x, i.y - t.y), default=None)
 
     def _fail_target(self, snap: Snapshot, actions: list[Action], why: str) -> None:
         if self.target is not None:

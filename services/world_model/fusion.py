@@ -68,7 +68,8 @@ class FusionParams:
     its cluster centre a detection confirms it [m]; process_noise: position variance growth [m^2/s]
     (keeps old estimates open to correction); merge_distance: same-colour tracks closer than this
     are one item [m]; event_radius: how far from the robot an event's track may be [m]; sigma_floor:
-    smallest published sigma [m]; claim_stale: a robot silent this long loses its grants [s]."""
+    smallest published sigma [m]; claim_stale: a robot silent this long loses its grants [s];
+    miss_range: farthest camera distance at which a missed detection counts [m]."""
 
     gate: float = 13.8
     max_gate: float = 0.28
@@ -81,6 +82,7 @@ class FusionParams:
     event_radius: float = 0.45
     sigma_floor: float = 0.01
     claim_stale: float = 10.0
+    miss_range: float = 2.6  # beyond this camera distance [m] a missing detection proves nothing (limit ~3.4 m)
 
 
 @dataclass
@@ -298,7 +300,8 @@ class WorldModel:
         margin = np.arcsin(np.minimum(1.0, camera.ITEM_RADIUS / np.maximum(d, 0.1))) + 0.04
         ghost_r = p.ghost_gate * 0.75
         view = np.array([
-            bool(camera.in_view(cam, xs[i : i + 1], ys[i : i + 1], margin=float(margin[i]))[0]) if not t.predicted
+            bool(camera.in_view(cam, xs[i : i + 1], ys[i : i + 1], margin=float(margin[i]), far=p.miss_range)[0])
+            if not t.predicted
             else bool(camera.in_view(cam, xs[i : i + 1], ys[i : i + 1],
                                      margin=math.asin(min(1.0, ghost_r / max(d[i], ghost_r + 1e-3))) + 0.03,
                                      near=0.3 + ghost_r, far=2.6 - ghost_r)[0])
