@@ -195,6 +195,12 @@ class PlannedTravel:
         self._costmap = costmap
         self._home: dict[tuple[int, float, float], float] = {}
 
+    def warm(self, robots: Iterable[str]) -> PlannedTravel:
+        """Build every planner's search graph now (the first plan of each would otherwise)."""
+        for name in [*robots, "_home"]:
+            self._planner(name).plan((-3.5, 0.0), (-2.0, 0.0), tolerance=0.3)
+        return self
+
     def _planner(self, robot: str) -> Planner:
         if robot not in self._planners:
             self._planners[robot] = Planner(self._costmap)
@@ -235,7 +241,10 @@ class OracleStrategy(Strategy):
     def __init__(self, ctx: StrategyContext, params: OracleParams | None = None, travel: PlannedTravel | None = None) -> None:
         super().__init__(ctx)
         self.params = params or OracleParams()
-        self.travel = travel
+        # Built and warmed here, before the clock starts: a first step spent building graphs
+        # would hold the paced clock long enough (under load) for the simulator to skip us.
+        self.travel = travel or PlannedTravel(True, self.params).warm([f"robot{i + 1}" for i in range(ctx.robots)])
+        self._travel_obstacles = True if travel is None else None
         self._state = State.WAITING
         self.target: Choice | None = None
         self.goal: NavGoal | None = None
@@ -281,7 +290,6 @@ class OracleStrategy(Strategy):
     def _assignment(self, snap: Snapshot, truth: SimTruth) -> dict[str, Choice]:
         """The fleet's assignment; only this robot's blacklist is known, so only it is applied
         (other robots' entries may differ slightly from what they compute themselves)."""
-        assert self.travel is not None
         return assign(
             truth.robots, truth.items, self.travel.to_item, self.travel.to_home, self.params, excluded=self._excluded(snap.now)
         )
@@ -338,8 +346,9 @@ class OracleStrategy(Strategy):
         mission = self._latest(snap, "mission")
         if not isinstance(truth, SimTruth) or not isinstance(mission, MissionInfo):
             return actions
-        if self.travel is None:
+        if self._travel_obstacles is not None and self._travel_obstacles != mission.obstacles:
             self.travel = PlannedTravel(mission.obstacles, self.params)
+            self._travel_obstacles = mission.obstacles
         me = self._me(truth)
         if me is None:
             return actions
