@@ -376,11 +376,18 @@ def _register_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     bench.add_parser(sub)
 
 
+def _register_chaos(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    from deploy import chaos  # noqa: PLC0415  (lazy: deploy.chaos imports helpers from here)
+
+    chaos.register(sub)
+
+
 COMMANDS: list[Callable[[argparse._SubParsersAction[argparse.ArgumentParser]], None]] = [
     _register_up,
     _register_estop,
     _register_map,
     _register_bench,
+    _register_chaos,
 ]
 
 

@@ -95,6 +95,7 @@ class RunnerConfig:
     backoff_max: float = 2.0  # [s] wall; restarts never wait longer than this
     stable_after: float = 10.0  # [s] wall up after which a process's backoff starts over
     drain: float = 0.5  # [s] wall after the simulator's exit for the last messages to land
+    settle: float = 30.0  # [s] wall after the mission for services still restarting to come up
     router_argv: tuple[str, ...] | None = None  # default: this interpreter's deploy.router
     extra_env: Mapping[str, str] = field(default_factory=dict)
 
@@ -337,6 +338,20 @@ class Runner:
         missing = sorted(keys.relative(k).removeprefix("alive/") for k in expected - alive.tokens)
         return False, f"not up after {self.config.ready_timeout:g} s: {', '.join(missing)}"
 
+    async def _settle(self, alive: Alive) -> None:
+        """Wait (bounded) for services restarting when the mission ended: a recorder or logger
+        stopped before it is back would never merge its recording or write the rows it missed."""
+        expected = {keys.alive(c.name) for c in self.services}
+        if expected <= alive.tokens:
+            return
+        waiting = sorted(keys.relative(k).removeprefix("alive/") for k in expected - alive.tokens)
+        log.info("waiting up to %g s for %s to come back before stopping", self.config.settle, ", ".join(waiting))
+        task = asyncio.ensure_future(alive.wait_for(lambda tokens: expected <= tokens))
+        if await self._until(task, self.config.settle):
+            with contextlib.suppress(TimeoutError):
+                task.result()
+            await asyncio.sleep(self.config.drain)  # let them catch up on what they missed
+
     async def run(self) -> RunResult:
         """Run the mission; every child is stopped when this returns or raises."""
         started = time.monotonic()
@@ -388,6 +403,7 @@ class Runner:
             code = self.simulator.proc.returncode
             result.sim_returncode = code
             await asyncio.sleep(self.config.drain)
+            await self._settle(alive)
             if code == 0:
                 result.exit_code, result.reason, result.detail = 0, "completed", "the mission ran to its end"
                 log.info("simulator finished the mission")

@@ -453,6 +453,8 @@ async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Eve
             log.warning("router back after %.2f s wall; resuming at sim %.2f s", time.monotonic() - router_lost_at, sim.time)
             router_lost_at = None
             recent_live.clear()
+            # Stall timers ran on through the outage; a fresh gate does not skip anyone for it.
+            gate = PaceGate(lag=settings.lag, stall_timeout=settings.stall_timeout)
         target = round((sim.steps + 1) * settings.dt, 9)
         now_wall = time.monotonic()
         live = [participant_name(k) for k in pace_alive.tokens]
