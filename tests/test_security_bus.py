@@ -14,6 +14,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import os
 import subprocess
 import sys
 import uuid
@@ -42,7 +43,7 @@ from bus_schema.messages import (
 )
 from bus_schema.zconfig import ZenohSettings
 from deploy.secure.certs import make_certs
-from deploy.secure.configs import Topology, Written, robot_processes, write_deployment
+from deploy.secure.configs import SIM_ROUTER, Topology, Written, robot_processes, write_deployment
 
 ROBOTS = ("robot1", "robot2")
 ARRIVAL = 5.0  # [s] wall: generous bound for an authorised message to cross two routers
@@ -398,3 +399,26 @@ class TestSecureMission:
                 sleeper.cancel()
             assert ack.msg.participant == "nav_planner-robot1"
             assert ack.msg.awaiting == pytest.approx(0.3)
+
+
+class TestSecureRouterProcess:
+    def one_router(self, tmp_path: Path, listen: str) -> Path:
+        topology = Topology(robots=("robot1",), cert_dir=tmp_path / "certs", sim_listen=listen, sim_endpoint=listen)
+        make_certs(topology.cert_dir, servers=(SIM_ROUTER,))
+        return write_deployment(topology, tmp_path / "zenoh").routers[SIM_ROUTER]
+
+    def test_it_exits_0_on_sigterm(self, tmp_path: Path) -> None:
+        """The file-driven router serves its TLS port and stops cleanly, without needing SIGKILL."""
+        port = free_port()
+        proc = start_secure_router(self.one_router(tmp_path, f"tls/127.0.0.1:{port}"))
+        wait_port(port)
+        assert stop_group(proc, timeout=30) == 0  # generous: the shared machine can be very loaded
+
+    def test_it_refuses_a_remote_endpoint_on_this_machine(self, tmp_path: Path) -> None:
+        """Without AURO_ZENOH_ALLOW_REMOTE=1 a config listening beyond loopback is refused with exit 2."""
+        config = self.one_router(tmp_path, "tls/0.0.0.0:7447")
+        env = {k: v for k, v in os.environ.items() if k != "AURO_ZENOH_ALLOW_REMOTE"}
+        command = [sys.executable, "-m", "deploy.secure.router", "--zenoh-config", str(config)]
+        done = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=60, check=False)
+        assert done.returncode == 2
+        assert "not on loopback" in done.stderr

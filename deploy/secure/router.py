@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import signal
 import sys
@@ -22,6 +23,8 @@ import zenoh
 
 from bus_schema.runtime import setup_logging
 from bus_schema.zconfig import ConfigError, ZenohSettings, build_config
+
+CLOSE_TIMEOUT = 5.0  # [s] wall
 
 
 def _endpoints(config: zenoh.Config, key: str) -> tuple[str, ...]:
@@ -72,8 +75,17 @@ def main(argv: list[str] | None = None) -> int:
         log.error("cannot start the router from %s: %s", args.zenoh_config, exc)
         return 2
     log.info("router listening on %s, linked to %s", ", ".join(settings.listen), ", ".join(settings.connect) or "nothing")
-    stop.wait()
-    session.close()  # type: ignore[no-untyped-call]
+    # Poll: a signal that lands on one of zenoh's threads would never wake a bare wait().
+    while not stop.wait(0.2):
+        pass
+    # Closing waits on the links' peers; bounded so that a stuck peer cannot keep the router up.
+    closer = threading.Thread(target=session.close, name="close", daemon=True)
+    closer.start()
+    closer.join(CLOSE_TIMEOUT)
+    if closer.is_alive():
+        log.warning("session did not close within %.0f s; exiting anyway", CLOSE_TIMEOUT)
+        logging.shutdown()
+        os._exit(0)
     log.info("router stopped")
     return 0
 
