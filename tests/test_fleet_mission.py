@@ -22,7 +22,7 @@ from bus_schema.bus import Bus, Envelope
 from bus_schema.messages import FleetState, SimTruth, WorldItems
 from bus_schema.zconfig import ZenohSettings
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]  # a 60 s mission on a shared 2-core machine
 
 DURATION = 60.0
 
