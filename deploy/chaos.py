@@ -105,6 +105,7 @@ class ChaosReport:
     log: LogCheck
     recording_valid: bool | None
     restarts: dict[str, int]
+    travelled_after_last_kill: dict[str, float] = field(default_factory=dict)  # [m] per robot, ground truth
 
     @property
     def ok(self) -> bool:
@@ -131,6 +132,7 @@ class ChaosReport:
             "log_csv": asdict(self.log),
             "recording_valid": self.recording_valid,
             "restarts": self.restarts,
+            "travelled_after_last_kill": self.travelled_after_last_kill,
         }
 
 
@@ -213,6 +215,19 @@ class Chaos:
         self.kills = kills
         self.alive: Alive | None = None
         self.truth: SimTruth | None = None
+        self.trail: list[tuple[float, dict[str, tuple[float, float]]]] = []  # ground truth, 10 Hz
+
+    def travelled_since(self, stamp: float) -> dict[str, float]:
+        """Path length [m] of each robot in ground truth from sim time `stamp` to the end."""
+        distance: dict[str, float] = {}
+        previous: dict[str, tuple[float, float]] = {}
+        for t, robots in self.trail:
+            for robot, (x, y) in robots.items():
+                if t >= stamp and robot in previous:
+                    px, py = previous[robot]
+                    distance[robot] = distance.get(robot, 0.0) + math.hypot(x - px, y - py)
+                previous[robot] = (x, y)
+        return {r: round(d, 3) for r, d in distance.items()}
 
     def attach(self, bus: Bus) -> None:
         self.monitor.attach(bus)
@@ -220,6 +235,7 @@ class Chaos:
 
         def on_truth(env: Envelope[SimTruth]) -> None:
             self.truth = env.msg
+            self.trail.append((env.msg.stamp, {r.robot_id: (r.x, r.y) for r in env.msg.robots}))
 
         bus.latest(keys.SIM_TRUTH, SimTruth).on_update.append(on_truth)
 
@@ -230,10 +246,11 @@ class Chaos:
         raise KeyError(f"no process {name!r} in this mission")
 
     def _back(self, name: str) -> bool:
-        """Whether `name` is up again on the bus (for the router: every service's token is back)."""
+        """Whether `name` is up again on the bus. The router is back once the simulator (never
+        killed, so its token only vanishes with the router) is seen through it again."""
         tokens = self.alive.tokens if self.alive is not None else set()
         if name == ROUTER:
-            return {keys.alive(c.name) for c in self.runner.services} <= tokens
+            return keys.alive(self.runner.simulator.name) in tokens
         return keys.alive(name) in tokens
 
     async def run(self) -> None:
@@ -247,6 +264,10 @@ class Chaos:
                 while self.monitor.sim_time < kill.planned_sim_time:  # noqa: ASYNC110
                     await asyncio.sleep(POLL)
                 watchers.append(await self._inject(kill))
+                if kill.process == ROUTER:
+                    # Sim time holds while the router is away: the next kills would all land at
+                    # once on its return, so let everyone rejoin first.
+                    await watchers[-1]
             await asyncio.gather(*watchers)
         finally:
             for task in watchers:
@@ -341,6 +362,7 @@ async def run_chaos(options: ChaosOptions) -> ChaosReport:
         log=check_log(out / "log.csv", sim_seconds),
         recording_valid=await asyncio.to_thread(verify_recording, out / "recording.rrd") if options.verify_recording else None,
         restarts=result.restarts,
+        travelled_after_last_kill=chaos.travelled_since(max((k.sim_time for k in injected), default=0.0)),
     )
     if len(injected) < len(kills):
         log.warning("chaos: only %d of %d kills were injected before the mission ended", len(injected), len(kills))
@@ -361,6 +383,7 @@ def format_report(report: ChaosReport, planned: int) -> str:
         f"rows lost {lg.rows_lost} of {lg.ticks_expected} ticks, final total {lg.final.get('total_value')}",
         f"recording valid: {report.recording_valid}",
         f"restarts: {', '.join(f'{k} {v}' for k, v in report.restarts.items() if v) or 'none'}",
+        f"travelled after the last kill [m]: {report.travelled_after_last_kill}",
         "chaos: OK" if report.ok else "chaos: FAILED " + "; ".join(lg.problems),
     ]
     return "\n".join(lines)

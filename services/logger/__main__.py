@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import heapq
+import itertools
 import logging
 import sys
+import time
 from pathlib import Path
 
 from bus_schema import keys
@@ -18,6 +21,8 @@ from services.logger.csvlog import CsvLog
 PROCESS = "logger"
 log = logging.getLogger("auro.logger")
 HISTORY = 100_000  # cached item logs to ask the simulator for after a (re)start (10 Hz: ~2.8 h)
+REORDER = 0.5  # [s] wall a row waits for earlier rows that arrive late (history replay vs live)
+REPLAY_WAIT = 5.0  # [s] wall a restarted logger holds rows until the history replay arrives
 
 
 async def record(bus: Bus, out: Path, stop: asyncio.Event) -> None:
@@ -25,12 +30,18 @@ async def record(bus: Bus, out: Path, stop: asyncio.Event) -> None:
 
     The subscription asks for the simulator's cached item logs, so a logger restarted mid-mission
     (or cut off by a router restart) writes the rows it missed; rows already in the file are
-    skipped, implausible messages are logged (rate-limited) and dropped.
+    skipped, implausible messages are logged (rate-limited) and dropped. The replay may arrive
+    after newer live messages, so rows pass through a short reorder buffer (by sim time), and a
+    restarted logger holds them until the replay shows up (bounded by REPLAY_WAIT).
     """
     sub = bus.reliable(keys.ITEM_LOG, ItemLog, maxsize=HISTORY, history=HISTORY)
     refused = RateLimitedLog(log)
     with CsvLog(out / "log.csv") as csv:
         log.info("logging %s to %s", keys.ITEM_LOG, csv.path)
+        pending: list[tuple[float, int, float, ItemLog]] = []  # heap of (stamp, arrival, wall, msg)
+        arrivals = itertools.count()
+        hold_until = time.monotonic() + REPLAY_WAIT if csv.last_stamp is not None else 0.0
+        last_sync = time.monotonic()
 
         def write(msg: ItemLog) -> None:
             why = csv.skip_reason(msg)
@@ -39,18 +50,29 @@ async def record(bus: Bus, out: Path, stop: asyncio.Event) -> None:
             elif why != "logged":
                 refused.warning("implausible", "dropped item log at sim %.3f s: %s", msg.stamp, why)
 
+        def flush(everything: bool = False) -> None:
+            now = time.monotonic()
+            while pending and (everything or (now >= hold_until and now - pending[0][2] >= REORDER)):
+                write(heapq.heappop(pending)[3])
+
         try:
             while not stop.is_set():
                 try:
-                    env = await sub.recv(timeout=1.0)
+                    env = await sub.recv(timeout=REORDER / 2)
+                    if csv.last_stamp is not None and env.msg.stamp <= csv.last_stamp:
+                        hold_until = 0.0  # the replay is arriving: order by the reorder window
+                    heapq.heappush(pending, (env.msg.stamp, next(arrivals), time.monotonic(), env.msg))
                 except TimeoutError:
+                    pass
+                flush()
+                if time.monotonic() - last_sync >= 1.0:
                     csv.sync()
-                    continue
-                write(env.msg)
+                    last_sync = time.monotonic()
         finally:
             # On stop (the runtime cancels this task) write what already arrived, then close.
             while (queued := sub.get_nowait()) is not None:
-                write(queued.msg)
+                heapq.heappush(pending, (queued.msg.stamp, next(arrivals), 0.0, queued.msg))
+            flush(everything=True)
 
 
 def parse_args(argv: list[str] | None) -> tuple[Path, ZenohSettings]:
