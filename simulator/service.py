@@ -54,6 +54,7 @@ ODOM_RATE = 50.0  # [Hz]
 TRUTH_RATE = 10.0  # [Hz]
 MISSION_PERIOD = 1.0  # [sim s]
 WAIT_POLL = 0.02  # [wall s] re-check period while the pace gate holds the clock
+STARTUP_SYNC_TIMEOUT = 5.0  # [wall s] to learn which paced participants are already up
 REJOIN_TIMEOUT = 5.0  # [wall s] to wait for paced participants to rejoin a restarted router
 ITEM_LOG_HISTORY_MAX = 100_000  # item logs kept for late / reconnecting loggers (10 Hz: ~2.8 h)
 
@@ -354,6 +355,17 @@ class OrderedInbox:
             self.wake.set()
 
 
+def _pace_snapshot(bus: Bus) -> set[str]:
+    """The paced participants' liveliness tokens present now (relative keys), by a blocking
+    liveliness query that ends when every router has answered."""
+    replies = bus.session.liveliness().get(bus.key(keys.ALL_PACE_ALIVE), timeout=STARTUP_SYNC_TIMEOUT)
+    found = set()
+    for reply in replies:
+        if reply.ok is not None:
+            found.add(keys.relative(str(reply.ok.key_expr), bus.namespace))
+    return found
+
+
 async def run_simulator(bus: Bus, settings: Settings, stop: asyncio.Event) -> None:
     sim = Simulation(
         SimConfig(
@@ -411,6 +423,15 @@ async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Eve
         settings.robots, settings.seed, settings.duration, settings.speed or "max", settings.camera, settings.obstacles,
     )  # fmt: skip
     await asyncio.sleep(0.3)  # let subscribers' declarations reach us before the first samples
+    # The liveliness subscriber's history arrives asynchronously (slowly on a loaded machine):
+    # before the first step, make sure it holds every paced participant already up, so none of
+    # them sees the clock start without it.
+    present = await asyncio.to_thread(_pace_snapshot, bus)
+    try:
+        await pace_alive.wait_for(lambda tokens: present <= tokens, STARTUP_SYNC_TIMEOUT)
+    except TimeoutError:
+        log.warning("liveliness of %s not seen after %.0f s", ", ".join(sorted(present - pace_alive.tokens)),
+                    STARTUP_SYNC_TIMEOUT)  # fmt: skip
     if settings.await_participants:
         try:
             await pace_alive.wait_for(lambda t: len(t) >= settings.await_participants, settings.await_timeout)

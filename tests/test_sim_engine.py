@@ -6,12 +6,14 @@ from __future__ import annotations
 import math
 import random
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from bus_schema import world
 from simulator.engine import SimConfig, Simulation
+from simulator.export_map import main as export_main
 from simulator.kinematics import compose
 
 
@@ -213,3 +215,23 @@ class TestWorldAgreesWithGrid:
             assert np.all(data[(sdf > world.MAP_RESOLUTION) & (data != world.UNKNOWN)] == world.FREE)
         finally:
             sim.close()
+
+
+class TestMapExport:
+    def test_export_writes_a_map_server_pair(self, tmp_path: Path) -> None:
+        """The CLI writes map.pgm (153 x 134, P5) and map.yaml with the grid's resolution and origin."""
+        assert export_main([str(tmp_path / "maps")]) == 0
+        pgm = (tmp_path / "maps" / "map.pgm").read_bytes()
+        assert pgm.startswith(b"P5\n153 134\n255\n")
+        assert len(pgm) == len(b"P5\n153 134\n255\n") + 153 * 134
+        yaml = (tmp_path / "maps" / "map.yaml").read_text()
+        assert "resolution: 0.05" in yaml and "origin: [-4.33, -3.37, 0.0]" in yaml
+
+    def test_obstacle_free_map_has_fewer_occupied_cells(self, tmp_path: Path) -> None:
+        """--no-obstacles exports the arena without its four obstacles."""
+        export_main([str(tmp_path), "--name", "full"])
+        export_main([str(tmp_path), "--name", "empty", "--no-obstacles"])
+        header = len(b"P5\n153 134\n255\n")
+        full = np.frombuffer((tmp_path / "full.pgm").read_bytes()[header:], dtype=np.uint8)
+        empty = np.frombuffer((tmp_path / "empty.pgm").read_bytes()[header:], dtype=np.uint8)
+        assert (full == 0).sum() > (empty == 0).sum() + 4 * 50

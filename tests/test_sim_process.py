@@ -47,13 +47,14 @@ async def wait_exit(proc: subprocess.Popen[bytes], timeout: float) -> int:
 
 
 async def drive_paced(bus: Bus, clock: Clock, until: float, command: Any) -> None:
-    """A deterministic paced driver: every 0.1 s of sim time publish command(t) for robot1."""
+    """A deterministic paced driver: at every multiple of 0.1 s of sim time up to `until`,
+    publish command(tick) for robot1 (ticks, not wake-up times, so the lag cannot leak in)."""
     await clock.wait_started(30)
-    async for t in clock.every(0.1):
-        if t >= until - 1e-9:
-            break
-        v, w = command(t)
-        bus.publish(keys.cmd_vel("robot1"), Twist(stamp=t, linear_x=v, angular_z=w))
+    while clock.now < until - 1e-9:
+        tick = round(math.floor(clock.now * 10 + 1e-6) / 10, 9)
+        v, w = command(tick)
+        bus.publish(keys.cmd_vel("robot1"), Twist(stamp=clock.now, linear_x=v, angular_z=w))
+        await clock.sleep_until(min(until, round(tick + 0.1, 9)))
 
 
 class TestSimulatorProcess:
