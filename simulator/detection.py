@@ -47,6 +47,8 @@ CONTOUR_INSET = 0.6  # [px]
 PIXEL_OFFSET = (0.0, -1.0)  # render pixel index minus continuous image coordinate [px]
 MIN_SILHOUETTE_RADIUS = 11.75  # [px]
 SILHOUETTE_POINTS = 32
+_PHI = np.linspace(0.0, 2.0 * math.pi, SILHOUETTE_POINTS, endpoint=False)
+_COS, _SIN = np.cos(_PHI), np.sin(_PHI)
 
 
 @dataclass(frozen=True)
@@ -143,34 +145,45 @@ def project_spheres(
     keep = (pc[:, 0] > radius + 0.02) & (dist > radius * 1.01)
     bearing = np.abs(np.arctan2(pc[:, 1], pc[:, 0]))
     keep &= bearing < half + np.arcsin(np.minimum(1.0, radius / np.maximum(dist, 1e-9)))
+    idx = np.flatnonzero(keep)
+    if idx.size == 0:
+        return []
+    c, d = pc[idx], dist[idx]
+    # Silhouette: the circle where the tangent cone from the camera touches each sphere.
+    k = 1.0 - (radius / d) ** 2
+    centre, rho = c * k[:, None], radius * np.sqrt(k)
+    a = c / d[:, None]
+    # e1 = axis x up (or axis x y for a sphere nearly overhead), e2 = axis x e1: written out,
+    # since np.cross on tiny arrays costs more than the rest of the projection.
+    up = np.abs(a[:, 2]) < 0.9
+    e1 = np.where(up[:, None], np.stack([a[:, 1], -a[:, 0], np.zeros_like(d)], axis=1),
+                  np.stack([-a[:, 2], np.zeros_like(d), a[:, 0]], axis=1))  # fmt: skip
+    e1 /= np.linalg.norm(e1, axis=1)[:, None]
+    e2 = np.stack(
+        [
+            a[:, 1] * e1[:, 2] - a[:, 2] * e1[:, 1],
+            a[:, 2] * e1[:, 0] - a[:, 0] * e1[:, 2],
+            a[:, 0] * e1[:, 1] - a[:, 1] * e1[:, 0],
+        ],
+        axis=1,
+    )
+    rim = centre[:, None, :] + rho[:, None, None] * (_COS[None, :, None] * e1[:, None, :] + _SIN[None, :, None] * e2[:, None, :])
+    ahead = np.all(rim[:, :, 0] > 1e-3, axis=1)
+    depth = np.where(rim[:, :, 0] > 1e-3, rim[:, :, 0], 1.0)
+    # Pinhole projection into render pixel-index coordinates.
+    u = W / 2 - F * rim[:, :, 1] / depth + PIXEL_OFFSET[0]
+    v = H / 2 - F * rim[:, :, 2] / depth + PIXEL_OFFSET[1]
+    umin, umax, vmin, vmax = u.min(axis=1), u.max(axis=1), v.min(axis=1), v.max(axis=1)
+    inside = ahead & (umax >= 0) & (vmax >= 0) & (umin <= W - 1) & (vmin <= H - 1)
+    touches = (umin < 0.5) | (vmin < 0.5) | (umax > W - 1.5) | (vmax > H - 1.5)
     out: list[Projection] = []
-    phi = np.linspace(0.0, 2.0 * math.pi, SILHOUETTE_POINTS, endpoint=False)
-    for i in (int(j) for j in np.flatnonzero(keep)):
-        c, d = pc[i], float(dist[i])
-        # Silhouette: the circle where the tangent cone from the camera touches the sphere.
-        k = 1.0 - (radius / d) ** 2
-        centre, rho = c * k, radius * math.sqrt(k)
-        axis = c / d
-        helper = np.array([0.0, 0.0, 1.0]) if abs(axis[2]) < 0.9 else np.array([0.0, 1.0, 0.0])
-        e1 = np.cross(axis, helper)
-        e1 /= np.linalg.norm(e1)
-        e2 = np.cross(axis, e1)
-        rim = centre + rho * (np.outer(np.cos(phi), e1) + np.outer(np.sin(phi), e2))
-        if np.any(rim[:, 0] <= 1e-3):
-            continue
-        # Pinhole projection into render pixel-index coordinates.
-        u = W / 2 - F * rim[:, 1] / rim[:, 0] + PIXEL_OFFSET[0]
-        v = H / 2 - F * rim[:, 2] / rim[:, 0] + PIXEL_OFFSET[1]
-        if u.max() < 0 or v.max() < 0 or u.min() > W - 1 or v.min() > H - 1:
-            continue  # wholly outside the frame
-        touches = u.min() < 0.5 or v.min() < 0.5 or u.max() > W - 1.5 or v.max() > H - 1.5
-        if clip_border and touches:
-            continue
-        (cx, cy), r = cv2.minEnclosingCircle(np.stack([u, v], axis=1).astype(np.float32))
+    for n in np.flatnonzero(inside & ~touches if clip_border else inside):
+        (cx, cy), r = cv2.minEnclosingCircle(np.stack([u[n], v[n]], axis=1).astype(np.float32))
         if r < min_radius:
             continue
+        i = int(idx[n])
         # A blob touching the border is never reported, but it still merges with its neighbours.
-        out.append(Projection(i, colours[i], d, cx, cy, r - CONTOUR_INSET, clean=not touches))
+        out.append(Projection(i, colours[i], float(d[n]), cx, cy, r - CONTOUR_INSET, clean=not bool(touches[n])))
     return out
 
 

@@ -4,11 +4,14 @@ cmd_vel under pacing, exits 0 at --duration, and gives the same outcome at --spe
 from __future__ import annotations
 
 import asyncio
+import base64
 import math
 import subprocess
 import sys
 from typing import Any
 
+import cv2
+import numpy as np
 import pytest
 from conftest import ROOT, settle, stop_group
 
@@ -16,9 +19,7 @@ from bus_schema import keys
 from bus_schema.bus import Bus
 from bus_schema.clock import Clock
 from bus_schema.messages import (
-    Clock as ClockMsg,
-)
-from bus_schema.messages import (
+    CameraFrame,
     ItemHolders,
     ItemList,
     ItemLog,
@@ -27,6 +28,9 @@ from bus_schema.messages import (
     Odometry,
     SimTruth,
     Twist,
+)
+from bus_schema.messages import (
+    Clock as ClockMsg,
 )
 from simulator.service import main
 
@@ -123,6 +127,25 @@ class TestSimulatorProcess:
             truth.close()
         assert poses[0] == pytest.approx(poses[1], abs=1e-9)
         assert poses[0][0] > -3.5 + 0.2  # it did drive
+
+
+class TestRenderMode:
+    async def test_render_camera_publishes_frames_and_detections(self, bus: Bus, proc_env: dict[str, str]) -> None:
+        """--camera render --publish-frames sends 640 x 480 JPEG frames and ItemLists."""
+        frames = bus.reliable(keys.camera("robot1"), CameraFrame)
+        items = bus.latest(keys.items("robot1"), ItemList)
+        await settle()
+        proc = start_simulator(
+            proc_env, "--camera", "render", "--publish-frames", "--camera-rate", "5", "--duration", "0.5", "--speed", "max"
+        )
+        try:
+            frame = (await frames.recv(60)).msg
+            assert await wait_exit(proc, 60) == 0
+        finally:
+            stop_group(proc)
+        image = cv2.imdecode(np.frombuffer(base64.b64decode(frame.jpeg_base64), dtype=np.uint8), cv2.IMREAD_COLOR)
+        assert image.shape == (480, 640, 3) and (frame.width, frame.height) == (640, 480)
+        assert items.value is not None
 
 
 class TestCommandLine:
