@@ -43,10 +43,11 @@ from bus_schema.messages import (
 )
 from bus_schema.zconfig import ZenohSettings
 from deploy.secure.certs import make_certs
-from deploy.secure.configs import SIM_ROUTER, Topology, Written, robot_processes, write_deployment
+from deploy.secure.configs import SIM_ROUTER, Topology, Written, write_deployment
 
 ROBOTS = ("robot1", "robot2")
-ARRIVAL = 5.0  # [s] wall: generous bound for an authorised message to cross two routers
+ARRIVAL = 15.0  # [s] wall: generous bound for an authorised message to cross two routers
+STARTUP = 60.0  # [s] wall: a router process starting on a loaded 2-core machine
 
 
 @dataclass(frozen=True)
@@ -107,7 +108,7 @@ def deployment(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Deployment]
     try:
         for router in topology.routers:  # the sim router first: the others link to it
             routers.append(start_secure_router(written.routers[router]))
-            wait_port(port_of(topology.endpoint_of(router)))
+            wait_port(port_of(topology.endpoint_of(router)), timeout=STARTUP)
         yield Deployment(topology, written, passwords)
     finally:
         for proc in routers:
@@ -375,7 +376,7 @@ class TestSecureMission:
 
     async def test_paced_clock_and_presence_cross_the_hosts(self, deployment: Deployment) -> None:
         """The simulator sees every robot process alive and the planner's pace acks as it sleeps on sim time."""
-        everyone = [p for robot in ROBOTS for p in robot_processes(robot)]
+        everyone = [p for robot in ROBOTS for p in deployment.topology.robot_processes(robot)]
         async with buses(deployment, "simulator", *everyone) as (sim, *robots):
             alive = sim.alive(keys.ALL_ALIVE)
             paced = sim.alive(keys.ALL_PACE_ALIVE)
@@ -411,7 +412,7 @@ class TestSecureRouterProcess:
         """The file-driven router serves its TLS port and stops cleanly, without needing SIGKILL."""
         port = free_port()
         proc = start_secure_router(self.one_router(tmp_path, f"tls/127.0.0.1:{port}"))
-        wait_port(port)
+        wait_port(port, timeout=STARTUP)
         assert stop_group(proc, timeout=30) == 0  # generous: the shared machine can be very loaded
 
     def test_it_refuses_a_remote_endpoint_on_this_machine(self, tmp_path: Path) -> None:

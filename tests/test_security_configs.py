@@ -64,6 +64,16 @@ class TestCerts:
 
 
 class TestConfigs:
+    def test_identities_follow_the_procfile(self, tmp_path: Path) -> None:
+        """Fleet-wide Procfile entries join the sim router, `{robot}` entries their robot's router."""
+        procfile = tmp_path / "Procfile"
+        procfile.write_text("simulator: python -m simulator\nmapper: python -m m\nplanner-{robot}: python -m p --robot {robot}\n")
+        sim, robot = configs.procfile_services(procfile)
+        topo = topology(tmp_path, sim_services=sim, robot_services=robot)
+        assert topo.local_identities(SIM_ROUTER) == ("simulator", "mapper", "viewer")
+        assert topo.local_identities("router-robot2") == ("planner-robot2",)
+        assert {"simulator", "controller-robot1", "nav_planner-robot1"} <= set(topology(tmp_path).service_identities)
+
     def test_every_file_parses_and_clients_point_at_their_own_router(self, tmp_path: Path) -> None:
         """Zenoh reads every generated file; each client connects where its host's router listens."""
         topo = topology(tmp_path)
@@ -84,10 +94,11 @@ class TestConfigs:
 
     def test_dictionaries_hold_exactly_the_local_users_and_secrets_are_private(self, tmp_path: Path) -> None:
         """The sim router knows sim-host services, viewers and robot links; a robot router its own services."""
-        written = write_deployment(topology(tmp_path), tmp_path / "out")
+        topo = topology(tmp_path)
+        written = write_deployment(topo, tmp_path / "out")
         sim_users = set(read_passwords(written.dictionaries[SIM_ROUTER]))
-        assert sim_users == {*configs.SIM_HOST_SERVICES, "viewer", "router-robot1", "router-robot2"}
-        assert set(read_passwords(written.dictionaries["router-robot1"])) == set(configs.robot_processes("robot1"))
+        assert sim_users == {*topo.sim_services, "viewer", "router-robot1", "router-robot2"}
+        assert set(read_passwords(written.dictionaries["router-robot1"])) == set(topo.robot_processes("robot1"))
         everything = read_passwords(written.passwords)
         for path in (*written.dictionaries.values(), *written.routers.values(), *written.clients.values()):
             assert stat.S_IMODE(path.stat().st_mode) == 0o600
@@ -116,6 +127,8 @@ class TestConfigs:
             ({"robots": ("robot1",), "sim_endpoint": "tcp/127.0.0.1:7447"}, "not TLS"),
             ({"robots": ("robot1",), "robot_endpoints": {"robot9": "tls/127.0.0.1:1"}}, "unknown robots"),
             ({"robots": ("robot1",), "viewers": ("simulator",)}, "clash"),
+            ({"robots": ("robot1",), "sim_services": ("logger",)}, "runs no 'simulator'"),
+            ({"robots": ("robot1",), "robot_services": ("pose",)}, "must hold"),
         ],
     )
     def test_inconsistent_topologies_are_refused(self, tmp_path: Path, kwargs: dict[str, object], message: str) -> None:

@@ -69,7 +69,7 @@ def secure(tmp_path: Path) -> Iterator[tuple[Topology, Written]]:
                     tmp_path / f"{router}.log",
                 )
             )
-            wait_port(int(topology.endpoint_of(router).rsplit(":", 1)[1]))
+            wait_port(int(topology.endpoint_of(router).rsplit(":", 1)[1]), timeout=60)
         yield topology, written
     finally:
         for proc in routers:

@@ -33,10 +33,12 @@ from pathlib import Path
 
 from bus_schema.keys import DEFAULT_NAMESPACE
 from bus_schema.zconfig import DEFAULT_PORT
+from deploy import procfile
 from deploy.secure.certs import make_certs
 
+# The documented example's processes; a Topology takes its own from deploy/Procfile.
 SIM_HOST_SERVICES = ("simulator", "item_assessment", "random_goal", "logger", "recorder")
-ROBOT_SERVICES = ("controller", "nav_planner", "pose")
+ROBOT_SERVICES = ("controller-{robot}", "nav_planner-{robot}", "pose-{robot}")
 SIM_ROUTER = "router-sim"
 SIMULATOR = "simulator"
 VIEWER = "viewer"
@@ -65,9 +67,13 @@ class TopologyError(ValueError):
     """A deployment description that cannot produce consistent configs."""
 
 
-def robot_processes(robot: str) -> tuple[str, ...]:
-    """The process names (and so the identities) of one robot's services."""
-    return tuple(f"{service}-{robot}" for service in ROBOT_SERVICES)
+def procfile_services(path: Path = procfile.DEFAULT_PROCFILE) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """(fleet-wide process names, robot-scoped name templates like `pose-{robot}`) of a Procfile.
+
+    Fleet-wide processes run on the sim host, robot-scoped ones on their robot's host.
+    """
+    entries = procfile.load(path)
+    return tuple(e.name for e in entries if not e.per_robot), tuple(e.name for e in entries if e.per_robot)
 
 
 def robot_router(robot: str) -> str:
@@ -97,6 +103,8 @@ class Topology:
     robot_endpoints: Mapping[str, str] = field(default_factory=dict)
     viewers: tuple[str, ...] = (VIEWER,)
     mtls: bool = True
+    sim_services: tuple[str, ...] = field(default_factory=lambda: procfile_services()[0])
+    robot_services: tuple[str, ...] = field(default_factory=lambda: procfile_services()[1])
 
     def __post_init__(self) -> None:
         if not self.robots:
@@ -109,6 +117,10 @@ class Topology:
         unknown = set(self.robot_endpoints) - set(self.robots)
         if unknown:
             raise TopologyError(f"endpoints given for unknown robots: {sorted(unknown)}")
+        if SIMULATOR not in self.sim_services:
+            raise TopologyError(f"the sim host runs no {SIMULATOR!r}: {self.sim_services}")
+        if not all("{robot}" in name for name in self.robot_services):
+            raise TopologyError(f"robot service names must hold {{robot}}: {self.robot_services}")
         clash = set(self.viewers) & set(self.service_identities)
         if clash:
             raise TopologyError(f"viewer names clash with service identities: {sorted(clash)}")
@@ -117,9 +129,13 @@ class Topology:
         default_port = DEFAULT_PORT + 1 + self.robots.index(robot)
         return self.robot_endpoints.get(robot, f"tls/127.0.0.1:{default_port}")
 
+    def robot_processes(self, robot: str) -> tuple[str, ...]:
+        """The process names (and so the identities) of one robot's services."""
+        return tuple(name.format(robot=robot) for name in self.robot_services)
+
     @property
     def service_identities(self) -> tuple[str, ...]:
-        return SIM_HOST_SERVICES + tuple(p for robot in self.robots for p in robot_processes(robot))
+        return self.sim_services + tuple(p for robot in self.robots for p in self.robot_processes(robot))
 
     @property
     def client_identities(self) -> tuple[str, ...]:
@@ -138,8 +154,8 @@ class Topology:
     def local_identities(self, router: str) -> tuple[str, ...]:
         """The clients that connect to `router` directly (viewers join the sim router)."""
         if router == SIM_ROUTER:
-            return SIM_HOST_SERVICES + self.viewers
-        return robot_processes(self._robot_of(router))
+            return self.sim_services + self.viewers
+        return self.robot_processes(self._robot_of(router))
 
     def endpoint_of(self, router: str) -> str:
         return self.sim_endpoint if router == SIM_ROUTER else self.robot_endpoint(self._robot_of(router))
@@ -229,7 +245,7 @@ def ownerships(topology: Topology) -> list[Ownership]:
     """Who alone may send what: the rules every router enforces on the faces it sees."""
     owned = [Ownership("world", SIM_GLOBAL_KEYS, PUBLISH, frozenset({SIMULATOR}))]
     for robot in topology.robots:
-        procs = frozenset(robot_processes(robot))
+        procs = frozenset(topology.robot_processes(robot))
         owned += [
             Ownership(f"{robot}-cmd_vel", (f"{robot}/cmd_vel",), PUBLISH, frozenset({f"nav_planner-{robot}"})),
             Ownership(f"{robot}-sensors", tuple(f"{robot}/{k}" for k in SIM_ROBOT_KEYS), PUBLISH, frozenset({SIMULATOR})),
@@ -262,7 +278,7 @@ def faces(topology: Topology, router: str) -> list[Face]:
     found = [Face(subject(name), frozenset({name})) for name in topology.local_identities(router)]
     if router == SIM_ROUTER:
         for robot in topology.robots:
-            found.append(Face(subject(robot_router(robot)), frozenset(robot_processes(robot))))
+            found.append(Face(subject(robot_router(robot)), frozenset(topology.robot_processes(robot))))
     else:
         if not topology.mtls:
             # Zenoh's usrpwd authenticates the side that connects only, so the link up to the
@@ -445,7 +461,10 @@ def example_configs() -> dict[str, dict[str, object]]:
 
     Paths point at /etc/auro and passwords are placeholders; generate real ones with `--out`.
     """
-    topology = Topology(robots=("robot1",), cert_dir=EXAMPLE_DIR / "certs")
+    # Fixed processes, not the Procfile's: the committed example changes only with this code.
+    topology = Topology(
+        robots=("robot1",), cert_dir=EXAMPLE_DIR / "certs", sim_services=SIM_HOST_SERVICES, robot_services=ROBOT_SERVICES
+    )
     placeholder = "CHANGE-ME"
     return {
         f"{SIM_ROUTER}.json5": router_config(topology, SIM_ROUTER, EXAMPLE_DIR / f"users-{SIM_ROUTER}.txt"),
