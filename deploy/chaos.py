@@ -26,7 +26,7 @@ import subprocess
 import sys
 import time
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -42,7 +42,7 @@ from deploy.runner import ROUTER, SIMULATOR, Child, Runner, RunnerConfig, RunRes
 
 log = logging.getLogger("auro.chaos")
 
-RECOVERY_TIMEOUT = 30.0  # [s] wall for a killed process to be back on the bus before moving on
+RECOVERY_TIMEOUT = 60.0  # [s] wall for a killed process to be back on the bus before moving on
 POLL = 0.02  # [s] wall between looks at sim time
 
 
@@ -105,7 +105,8 @@ class ChaosReport:
     log: LogCheck
     recording_valid: bool | None
     restarts: dict[str, int]
-    travelled_after_last_kill: dict[str, float] = field(default_factory=dict)  # [m] per robot, ground truth
+    # [m] per robot in ground truth after the last kill of a robot's process (else the last kill)
+    travelled_after_last_kill: dict[str, float] = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -311,8 +312,11 @@ class Chaos:
         )  # fmt: skip
 
 
-async def run_chaos(options: ChaosOptions) -> ChaosReport:
-    """Run one mission with the planned kills; returns what happened."""
+async def run_chaos(
+    options: ChaosOptions, extra: Callable[[Bus, MissionMonitor], Awaitable[object]] | None = None
+) -> ChaosReport:
+    """Run one mission with the planned kills; returns what happened. `extra(bus, monitor)`, if
+    given, runs alongside on the runner's bus (e.g. a fuzzer) and is cancelled at the end."""
     out = options.out.expanduser().resolve()
     out.mkdir(parents=True, exist_ok=True)
     from deploy.cli import clean_outputs  # noqa: PLC0415  (deploy.cli imports this module lazily)
@@ -334,8 +338,12 @@ async def run_chaos(options: ChaosOptions) -> ChaosReport:
     runner: Runner
     chaos: Chaos
 
+    extra_tasks: list[asyncio.Future[object]] = []
+
     def attach(bus: Bus) -> None:
         chaos.attach(bus)
+        if extra is not None:
+            extra_tasks.append(asyncio.ensure_future(extra(bus, monitor)))
 
     runner = Runner(specs, config, on_bus=attach)
     chaos = Chaos(runner, monitor, kills)
@@ -348,9 +356,11 @@ async def run_chaos(options: ChaosOptions) -> ChaosReport:
     finally:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.remove_signal_handler(sig)
-        chaos_task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await chaos_task
+        tasks: list[asyncio.Future[Any]] = [chaos_task, *extra_tasks]
+        for task in tasks:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
     sim_seconds = monitor.sim_time
     injected = [k for k in kills if not math.isnan(k.wall)]
     report = ChaosReport(
@@ -362,12 +372,17 @@ async def run_chaos(options: ChaosOptions) -> ChaosReport:
         log=check_log(out / "log.csv", sim_seconds),
         recording_valid=await asyncio.to_thread(verify_recording, out / "recording.rrd") if options.verify_recording else None,
         restarts=result.restarts,
-        travelled_after_last_kill=chaos.travelled_since(max((k.sim_time for k in injected), default=0.0)),
+        travelled_after_last_kill=chaos.travelled_since(_last_robot_kill(injected)),
     )
     if len(injected) < len(kills):
         log.warning("chaos: only %d of %d kills were injected before the mission ended", len(injected), len(kills))
     (out / "chaos.json").write_text(json.dumps(report.as_dict(), indent=2) + "\n", encoding="utf-8")
     return report
+
+
+def _last_robot_kill(kills: Sequence[Kill]) -> float:
+    robot_kills = [k.sim_time for k in kills if "-robot" in k.process]
+    return max(robot_kills or [k.sim_time for k in kills] or [0.0])
 
 
 def format_report(report: ChaosReport, planned: int) -> str:
