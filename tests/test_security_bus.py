@@ -412,8 +412,11 @@ class TestSecureRouterProcess:
         """The file-driven router serves its TLS port and stops cleanly, without needing SIGKILL."""
         port = free_port()
         proc = start_secure_router(self.one_router(tmp_path, f"tls/127.0.0.1:{port}"))
-        wait_port(port, timeout=STARTUP)
-        assert stop_group(proc, timeout=30) == 0  # generous: the shared machine can be very loaded
+        try:
+            wait_port(port, timeout=STARTUP)
+        finally:
+            code = stop_group(proc, timeout=30)  # generous: the shared machine can be very loaded
+        assert code == 0
 
     def test_it_refuses_a_remote_endpoint_on_this_machine(self, tmp_path: Path) -> None:
         """Without AURO_ZENOH_ALLOW_REMOTE=1 a config listening beyond loopback is refused with exit 2."""
