@@ -3,10 +3,11 @@ pybullet arena, never passing through walls, obstacles or each other; wheel odom
 rules; and the sensors (lidar, camera detections). The service module only adds pacing and
 messages, so tests and benchmarks can drive this directly.
 
-Motion is a kinematic unicycle step per fixed `dt`. A step that would make a robot's body
-penetrate anything is replaced by the best of: sliding along the contact (the component into
-the obstacle removed), turning on the spot, or staying put. Robots move in id order, each
-against the others' already-updated poses, so a run is deterministic.
+Motion is a kinematic unicycle step per fixed `dt`. A step that would bring a robot's body
+closer than SKIN to anything is replaced by the first that works of: sliding along the contact
+(the component into the obstacle removed), the largest clear fraction of the step (bisection),
+turning on the spot, or staying put. Robots move in id order, each against the others'
+already-updated poses, so a run is deterministic.
 """
 
 from __future__ import annotations

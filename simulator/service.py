@@ -55,6 +55,7 @@ TRUTH_RATE = 10.0  # [Hz]
 MISSION_PERIOD = 1.0  # [sim s]
 WAIT_POLL = 0.02  # [wall s] re-check period while the pace gate holds the clock
 STARTUP_SYNC_TIMEOUT = 5.0  # [wall s] to learn which paced participants are already up
+WATCH_PERIOD = 0.02  # [wall s] between checks that the router is still there
 REJOIN_TIMEOUT = 5.0  # [wall s] to wait for paced participants to rejoin a restarted router
 ITEM_LOG_HISTORY_MAX = 100_000  # item logs kept for late / reconnecting loggers (10 Hz: ~2.8 h)
 
@@ -398,7 +399,15 @@ async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Eve
 
     estop.on_update.append(on_estop)
     pace_alive = bus.alive(keys.ALL_PACE_ALIVE)
-    pace_alive.listeners.append(lambda _key, _alive: wake.set())
+    live: list[str] = []
+    live_dirty = True  # recompute `live` only when a liveliness token came or went
+
+    def on_token(_key: str, _alive: bool) -> None:
+        nonlocal live_dirty
+        live_dirty = True
+        wake.set()
+
+    pace_alive.listeners.append(on_token)
     gate = PaceGate(lag=settings.lag, stall_timeout=settings.stall_timeout)
     pacer = WallPacer(settings.speed)
 
@@ -453,8 +462,19 @@ async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Eve
     watch_router = bool(bus.session.info.routers_zid())
     router_lost_at: float | None = None
     recent_live: list[tuple[float, int]] = []  # (wall [s], live paced participants), last 3 s
+    next_watch = 0.0  # wall time of the next router / participant bookkeeping
     while sim.steps < end_step and not stop.is_set():
-        if watch_router and not bus.session.info.routers_zid():
+        now_wall = time.monotonic()
+        # Asking zenoh for the routers costs more than a physics step: do it every WATCH_PERIOD.
+        router_up = True
+        if now_wall >= next_watch or router_lost_at is not None:
+            next_watch = now_wall + WATCH_PERIOD
+            router_up = not watch_router or bool(bus.session.info.routers_zid())
+            if router_up and router_lost_at is None:
+                recent_live.append((now_wall, len(pace_alive.tokens)))
+                if now_wall - recent_live[0][0] > 3.0:
+                    del recent_live[: len(recent_live) // 2]
+        if not router_up:
             if router_lost_at is None:
                 router_lost_at = time.monotonic()
                 log.warning("lost the router at sim %.2f s; holding sim time until it is back", sim.time)
@@ -477,11 +497,9 @@ async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Eve
             # Stall timers ran on through the outage; a fresh gate does not skip anyone for it.
             gate = PaceGate(lag=settings.lag, stall_timeout=settings.stall_timeout)
         target = round((sim.steps + 1) * settings.dt, 9)
-        now_wall = time.monotonic()
-        live = [participant_name(k) for k in pace_alive.tokens]
-        recent_live.append((now_wall, len(live)))
-        if now_wall - recent_live[0][0] > 3.0:
-            del recent_live[: len(recent_live) // 2]
+        if live_dirty:
+            live_dirty = False
+            live = [participant_name(k) for k in pace_alive.tokens]
         decision = gate.decide(target, live, acks, now_wall)
         for name in decision.skipped:
             log.warning("paced participant %s stalled for %.1f s at sim %.2f s; skipping it until it acks", name,
