@@ -160,8 +160,8 @@ def _validate() -> None:
         ALL_STATES, ALL_SCANS, ALL_ITEMS, ALL_CAMERAS, ALL_PLANS, ALL_NAV_STATUS,
         WORLD_ITEMS, WORLD_COVERAGE, ALL_FLEET_STATES,
     ]  # fmt: skip
-    for fn in (cmd_vel, odom, scan, items, camera, pose, state, nav_goal, nav_cancel, nav_feedback, nav_status, nav_plan, fleet_state):
-        examples.append(fn("robot1"))
+    per_robot = (cmd_vel, odom, scan, items, camera, pose, state, nav_goal, nav_cancel, nav_feedback, nav_status, nav_plan)
+    examples.extend(fn("robot1") for fn in (*per_robot, fleet_state))
     for key in examples:
         zenoh.KeyExpr(absolute(key))
 

@@ -94,7 +94,8 @@ def settings_from_args(args: argparse.Namespace, env: Mapping[str, str] | None =
     config_file = args.zenoh_config or (Path(env["AURO_ZENOH_CONFIG"]) if env.get("AURO_ZENOH_CONFIG") else None)
     return ZenohSettings(
         mode=args.mode or env.get("AURO_ZENOH_MODE", "client"),
-        connect=_split(connect) if connect else (DEFAULT_ROUTER,),
+        # A config file's own endpoints win over the loopback default.
+        connect=_split(connect) if connect else (() if config_file else (DEFAULT_ROUTER,)),
         listen=_split(listen) if listen else (),
         config_file=config_file,
         namespace=args.namespace or env.get("AURO_NAMESPACE", DEFAULT_NAMESPACE),

@@ -36,8 +36,12 @@ def main(argv: list[str] | None = None) -> int:
         log.error("cannot start the router on port %d: %s", args.port, exc)
         return 2
     log.info("router listening on tcp/127.0.0.1:%d", args.port)
-    stop.wait()
-    session.close()  # type: ignore[no-untyped-call]
+    # Poll: a signal delivered to one of zenoh's threads would not wake a bare wait().
+    while not stop.wait(0.2):
+        pass
+    closer = threading.Thread(target=session.close, daemon=True)
+    closer.start()
+    closer.join(5.0)  # never hang the shutdown on a stuck link
     logging.getLogger("auro.router").info("router stopped")
     return 0
 
