@@ -51,6 +51,7 @@ PROCESS = "simulator"
 log = logging.getLogger("auro.simulator")
 
 ODOM_RATE = 50.0  # [Hz]
+ODOM_LIMIT = 9.99  # [m] odom-frame coordinates are clipped to what the message accepts
 TRUTH_RATE = 10.0  # [Hz]
 MISSION_PERIOD = 1.0  # [sim s]
 WAIT_POLL = 0.02  # [wall s] re-check period while the pace gate holds the clock
@@ -131,8 +132,8 @@ def parse_settings(parser: argparse.ArgumentParser, args: argparse.Namespace) ->
             parser.error(f"--speed must be a number > 0 or 'max', got {args.speed!r}")
     if not 0 < args.camera_rate <= 100:
         parser.error(f"--camera-rate must be in (0, 100] Hz, got {args.camera_rate}")
-    if not 0 <= args.odom_noise <= 1:
-        parser.error(f"--odom-noise must be in [0, 1], got {args.odom_noise}")
+    if not 0 <= args.odom_noise <= 0.5:
+        parser.error(f"--odom-noise must be in [0, 0.5], got {args.odom_noise}")
     if not 0 <= args.lag <= 10:
         parser.error(f"--lag must be in [0, 10] sim seconds, got {args.lag}")
     if args.stall_timeout <= 0:
@@ -193,6 +194,9 @@ class Publisher:
         stamp = self.sim.time
         for robot in self.sim.robots:
             x, y, yaw = robot.odom_pose
+            if abs(x) > ODOM_LIMIT or abs(y) > ODOM_LIMIT:
+                # Only a drifting noisy odometry gets here; a message out of range would be refused.
+                x, y = max(-ODOM_LIMIT, min(ODOM_LIMIT, x)), max(-ODOM_LIMIT, min(ODOM_LIMIT, y))
             v, w = robot.twist
             self.bus.publish(
                 self._odom_keys[robot.robot_id],

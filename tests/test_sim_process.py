@@ -162,6 +162,7 @@ class TestCommandLine:
             ["--camera", "hd"],
             ["--camera-rate", "0"],
             ["--odom-noise", "-0.1"],
+            ["--odom-noise", "0.9"],
             ["--lag", "-1"],
             ["--stall-timeout", "0"],
             ["--publish-frames"],
