@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import math
 import random
+import subprocess
+import sys
 from collections.abc import Iterator
 
 import cv2
@@ -227,3 +229,13 @@ class TestFastAgreesWithRender:
                 sim.close()
         assert matched > 40
         assert matched / (matched + only_one) >= 0.75, (matched, only_one)
+
+
+def test_pure_modules_import_neither_zenoh_nor_rerun_nor_pybullet() -> None:
+    """Detection, item rules, pacing and kinematics load without the bus, rerun or pybullet."""
+    code = (
+        "import sys, simulator.detection, simulator.items, simulator.pacing, simulator.kinematics; "
+        "print(sorted(m for m in ('zenoh', 'rerun', 'pybullet') if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120)
+    assert out.stdout.strip() == "[]"
