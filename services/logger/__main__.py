@@ -15,6 +15,7 @@ from bus_schema import keys
 from bus_schema.bus import Bus, RateLimitedLog
 from bus_schema.messages import ItemLog
 from bus_schema.runtime import run, setup_logging
+from bus_schema.world import ITEM_RULE_PERIOD
 from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_from_args
 from services.logger.csvlog import CsvLog
 
@@ -22,7 +23,8 @@ PROCESS = "logger"
 log = logging.getLogger("auro.logger")
 HISTORY = 100_000  # cached item logs to ask the simulator for after a (re)start (10 Hz: ~2.8 h)
 REORDER = 0.5  # [s] wall a row waits for earlier rows that arrive late (history replay vs live)
-REPLAY_WAIT = 5.0  # [s] wall a restarted logger holds rows until the history replay arrives
+REPLAY_WAIT = 15.0  # [s] wall a restarted logger holds rows that leave a gap, for the history replay
+GAP = ITEM_RULE_PERIOD + 1e-3  # [sim s] rows further apart than one item-log tick leave a gap
 
 
 async def record(bus: Bus, out: Path, stop: asyncio.Event) -> None:
@@ -40,27 +42,41 @@ async def record(bus: Bus, out: Path, stop: asyncio.Event) -> None:
         log.info("logging %s to %s", keys.ITEM_LOG, csv.path)
         pending: list[tuple[float, int, float, ItemLog]] = []  # heap of (stamp, arrival, wall, msg)
         arrivals = itertools.count()
-        hold_until = time.monotonic() + REPLAY_WAIT if csv.last_stamp is not None else 0.0
+        recovered = csv.last_stamp  # sim time of the last row already in the file, if any
+        hold_until = time.monotonic() + REPLAY_WAIT if recovered is not None else 0.0
         last_sync = time.monotonic()
+        replayed = 0
 
         def write(msg: ItemLog) -> None:
+            nonlocal replayed
             why = csv.skip_reason(msg)
             if why is None:
                 csv.append(msg)
             elif why != "logged":
                 refused.warning("implausible", "dropped item log at sim %.3f s: %s", msg.stamp, why)
+            elif recovered is not None and msg.stamp <= recovered + 1e-3:
+                replayed += 1
+            else:  # older than a row written already: it came too late to keep the file in order
+                refused.warning("late", "item log at sim %.3f s arrived after newer rows; not logged", msg.stamp)
+
+        start_counter = csv.counter
+
+        def holding(now: float) -> bool:
+            # A restarted logger waits for the replay only while its first new row would leave a
+            # gap after the rows already in the file.
+            if now >= hold_until or recovered is None or csv.counter > start_counter or not pending:
+                return False
+            return pending[0][0] > recovered + GAP
 
         def flush(everything: bool = False) -> None:
             now = time.monotonic()
-            while pending and (everything or (now >= hold_until and now - pending[0][2] >= REORDER)):
+            while pending and (everything or (not holding(now) and now - pending[0][2] >= REORDER)):
                 write(heapq.heappop(pending)[3])
 
         try:
             while not stop.is_set():
                 try:
                     env = await sub.recv(timeout=REORDER / 2)
-                    if csv.last_stamp is not None and env.msg.stamp <= csv.last_stamp:
-                        hold_until = 0.0  # the replay is arriving: order by the reorder window
                     heapq.heappush(pending, (env.msg.stamp, next(arrivals), time.monotonic(), env.msg))
                 except TimeoutError:
                     pass
@@ -73,6 +89,8 @@ async def record(bus: Bus, out: Path, stop: asyncio.Event) -> None:
             while (queued := sub.get_nowait()) is not None:
                 heapq.heappush(pending, (queued.msg.stamp, next(arrivals), 0.0, queued.msg))
             flush(everything=True)
+            if replayed:
+                log.info("skipped %d replayed item log(s) already in the file", replayed)
 
 
 def parse_args(argv: list[str] | None) -> tuple[Path, ZenohSettings]:

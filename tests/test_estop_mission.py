@@ -1,0 +1,92 @@
+"""Emergency stop on a running mission: every robot halts within 0.1 s of sim time, stays still
+while it is engaged, and navigation and the mission resume after release.
+
+The stop latency is measured from the simulator's own odometry twist (50 Hz): from the sim time
+the stop was sent at to the first odometry sample of each robot with zero twist.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+from conftest import free_port
+
+from bus_schema import keys
+from bus_schema.bus import Bus, Envelope
+from bus_schema.messages import EStop, Odometry, SimTruth
+from bus_schema.world import robot_ids
+from deploy.chaos import ChaosOptions, run_chaos
+from deploy.progress import MissionMonitor
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
+
+ROBOTS = 2
+STOP_BOUND = 0.1  # [sim s]
+
+
+@dataclass
+class Observed:
+    odom: dict[str, list[tuple[float, float, float]]] = field(default_factory=dict)  # stamp, v, w
+    truth: list[SimTruth] = field(default_factory=list)
+    engaged_at: float | None = None  # sim time the stop was sent [s]
+    released_at: float | None = None
+
+
+async def drive_estop(bus: Bus, monitor: MissionMonitor, seen: Observed) -> None:
+    """Engage once every robot is moving, hold 3 s of sim time, release."""
+    for robot in robot_ids(ROBOTS):
+        seen.odom[robot] = []
+
+        def on_odom(env: Envelope[Odometry], robot: str = robot) -> None:
+            seen.odom[robot].append((env.msg.stamp, env.msg.linear_x, env.msg.angular_z))
+
+        bus.latest(keys.odom(robot), Odometry).on_update.append(on_odom)
+    bus.latest(keys.SIM_TRUTH, SimTruth).on_update.append(lambda env: seen.truth.append(env.msg))
+
+    def all_moving() -> bool:
+        return monitor.sim_time > 8.0 and all(samples and abs(samples[-1][1]) > 0.05 for samples in seen.odom.values())
+
+    while not all_moving():  # noqa: ASYNC110  (sim time and odometry are polled)
+        await asyncio.sleep(0.01)
+    seen.engaged_at = monitor.sim_time
+    bus.publish(keys.ESTOP, EStop(stamp=seen.engaged_at, engaged=True, source="test"))
+    while monitor.sim_time < seen.engaged_at + 3.0:  # noqa: ASYNC110
+        await asyncio.sleep(0.01)
+    seen.released_at = monitor.sim_time
+    bus.publish(keys.ESTOP, EStop(stamp=seen.released_at, engaged=False, source="test"))
+
+
+class TestEmergencyStop:
+    async def test_engaging_halts_every_robot_within_a_tenth_of_a_second_and_release_resumes(self, tmp_path: Path) -> None:
+        """Stop latency <= 0.1 sim s per robot, no motion while engaged, motion and a complete mission after release."""
+        seen = Observed()
+        options = ChaosOptions(
+            out=tmp_path, duration=30.0, kills=0, robots=ROBOTS, seed=4, port=free_port(), namespace="estop",
+            verify_recording=False,
+        )  # fmt: skip
+        report = await run_chaos(options, extra=lambda bus, monitor: drive_estop(bus, monitor, seen))
+        assert report.result.exit_code == 0
+        assert seen.engaged_at is not None and seen.released_at is not None
+        engaged, released = seen.engaged_at, seen.released_at
+
+        latencies = {}
+        for robot, samples in seen.odom.items():
+            after = [(t, v, w) for t, v, w in samples if t >= engaged]
+            stopped = next(t for t, v, w in after if v == 0.0 and w == 0.0)
+            latencies[robot] = round(stopped - engaged, 3)
+            held = [(t, v, w) for t, v, w in after if stopped <= t < released]
+            assert all(v == 0.0 and w == 0.0 for _, v, w in held), robot
+            assert any(abs(v) > 0.05 for t, v, _ in samples if t > released), f"{robot} never moved after release"
+        print(f"stop latency [sim s]: {latencies}")
+        assert all(lat <= STOP_BOUND for lat in latencies.values()), latencies
+
+        # Ground truth agrees: nobody moves between the stop and the release.
+        still = [s for s in seen.truth if engaged + STOP_BOUND + 0.05 <= s.stamp < released]
+        assert len(still) >= 20
+        for robot in robot_ids(ROBOTS):
+            poses = [(r.x, r.y) for s in still for r in s.robots if r.robot_id == robot]
+            assert max(math.dist(poses[0], p) for p in poses) < 1e-6, robot
