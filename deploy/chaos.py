@@ -312,11 +312,10 @@ class Chaos:
         )  # fmt: skip
 
 
-async def run_chaos(
-    options: ChaosOptions, extra: Callable[[Bus, MissionMonitor], Awaitable[object]] | None = None
-) -> ChaosReport:
-    """Run one mission with the planned kills; returns what happened. `extra(bus, monitor)`, if
-    given, runs alongside on the runner's bus (e.g. a fuzzer) and is cancelled at the end."""
+async def run_chaos(options: ChaosOptions, extra: Callable[[Bus, Chaos], Awaitable[object]] | None = None) -> ChaosReport:
+    """Run one mission with the planned kills; returns what happened. `extra(bus, chaos)`, if
+    given, runs alongside on the runner's bus (a fuzzer, a test's probe; `chaos.runner` and
+    `chaos.monitor` give the processes and sim time) and is cancelled at the end."""
     out = options.out.expanduser().resolve()
     out.mkdir(parents=True, exist_ok=True)
     from deploy.cli import clean_outputs  # noqa: PLC0415  (deploy.cli imports this module lazily)
@@ -343,7 +342,7 @@ async def run_chaos(
     def attach(bus: Bus) -> None:
         chaos.attach(bus)
         if extra is not None:
-            extra_tasks.append(asyncio.ensure_future(extra(bus, monitor)))
+            extra_tasks.append(asyncio.ensure_future(extra(bus, chaos)))
 
     runner = Runner(specs, config, on_bus=attach)
     chaos = Chaos(runner, monitor, kills)

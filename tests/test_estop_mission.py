@@ -68,7 +68,7 @@ class TestEmergencyStop:
             out=tmp_path, duration=30.0, kills=0, robots=ROBOTS, seed=4, port=free_port(), namespace="estop",
             verify_recording=False,
         )  # fmt: skip
-        report = await run_chaos(options, extra=lambda bus, monitor: drive_estop(bus, monitor, seen))
+        report = await run_chaos(options, extra=lambda bus, chaos: drive_estop(bus, chaos.monitor, seen))
         assert report.result.exit_code == 0
         assert seen.engaged_at is not None and seen.released_at is not None
         engaged, released = seen.engaged_at, seen.released_at
