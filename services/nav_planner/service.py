@@ -209,8 +209,10 @@ class NavPlannerService:
                 log.warning("no scan %s: robot stopped, goal held", since)
             else:
                 log.warning("scans are back: resuming")
-        res = self.nav.step(now, pose, stamp, self._estop or blind)
-        if blind and not self._estop:
+        # Without a pose the navigator stops the robot itself (and aborts NO_POSE in time).
+        hold = blind and pose is not None
+        res = self.nav.step(now, pose, stamp, self._estop or hold)
+        if hold and not self._estop:
             res.notes = [n for n in res.notes if not n.startswith("e-stop")]
         self._publish(res)
         self.ticks += 1
