@@ -89,12 +89,12 @@ class TestExpand:
 
     @pytest.mark.parametrize("count", [1, 2, 3])
     def test_shipped_procfile_expands_to_the_fleet(self, count: int) -> None:
-        """deploy/Procfile gives controller, pose, nav_planner per robot plus five singletons."""
+        """deploy/Procfile gives controller, pose, nav_planner per robot plus six singletons."""
         specs = procfile.expand(procfile.load(procfile.DEFAULT_PROCFILE), {**PARAMS, "robots": str(count)}, robot_ids(count))
         names = [s.name for s in specs]
         per_robot = {f"{svc}-{r}" for svc in ("controller", "pose", "nav_planner") for r in robot_ids(count)}
-        assert set(names) == per_robot | {"item_assessment", "random_goal", "logger", "recorder", "simulator"}
-        assert len(names) == len(set(names)) == 3 * count + 5
+        assert set(names) == per_robot | {"item_assessment", "random_goal", "world_model", "logger", "recorder", "simulator"}
+        assert len(names) == len(set(names)) == 3 * count + 6
         by_name = {s.name: s for s in specs}
         assert by_name["controller-robot1"].module == "services.controller"
         assert by_name["simulator"].module == "simulator"
