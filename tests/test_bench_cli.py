@@ -42,8 +42,11 @@ class TestRefusals:
             (["--jobs", "64"], "more than twice"),
         ],
     )
-    def test_mission_refuses(self, flags: list[str], message: str, capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    def test_mission_refuses(
+        self, flags: list[str], message: str, capsys: pytest.CaptureFixture[str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    ) -> None:
         """Bad `bench mission` values exit 2 with a message naming the problem."""
+        monkeypatch.setattr("os.cpu_count", lambda: 2)  # the --jobs bound is relative to the cores
         err = refused(["bench", "mission", "--out", str(tmp_path / "o"), *flags], capsys)
         assert message in err and "auro bench mission" in err
 
