@@ -18,6 +18,7 @@ import numpy as np
 
 from bus_schema import keys, world
 from bus_schema.bus import Bus, Envelope
+from bus_schema.clock import Clock
 from bus_schema.messages import LaserScan, Odometry, RobotPose
 from bus_schema.runtime import run, setup_logging
 from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_from_args
@@ -28,6 +29,7 @@ from services.nav.odom_buffer import OdomBuffer
 log = logging.getLogger("auro.pose")
 
 STATS_PERIOD = 30.0  # [sim s] between localisation summaries in the log
+PACE_PERIOD = 0.05  # [sim s] between pacing acks
 
 
 @dataclass(frozen=True)
@@ -99,7 +101,13 @@ async def run_pose(bus: Bus, settings: PoseSettings, stop: asyncio.Event) -> Non
     x, y, yaw = settings.initial_pose
     log.info("pose service up: map -> odom starts at (%.2f, %.2f, %.2f); scan matching %s", x, y, yaw,
              "on" if settings.localise else "off")  # fmt: skip
-    await stop.wait()
+    # The pose is event-driven, but it is on the navigation's critical path: as a paced
+    # participant it keeps a CPU-starved pose service from falling seconds of sim time behind
+    # at --speed max (its acks come from the same loop that handles odometry, in order).
+    clock = Clock(bus, participant=f"pose-{settings.robot}")
+    async for _ in clock.every(PACE_PERIOD):
+        if stop.is_set():
+            return
 
 
 def _parse_pose(text: str) -> Pose2:
