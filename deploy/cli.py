@@ -153,6 +153,11 @@ def _register_up(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     p.add_argument("--strategy", type=_word, default="seed", help="controller strategy (default %(default)s)")
     p.add_argument("--no-obstacles", action="store_true", help="remove the four static obstacles")
     p.add_argument("--odom-noise", type=_non_negative, default=None, help="odometry noise for the simulator (default: its own)")
+    p.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="exact lock step: the simulator never runs ahead of the robots' loops (repeatable runs, about 40%% slower)",
+    )
     p.add_argument("--port", type=_port, default=DEFAULT_PORT, help="router port on 127.0.0.1 (default %(default)s)")
     p.add_argument("--procfile", type=Path, default=procfile.DEFAULT_PROCFILE, help="Procfile to run (default: deploy/Procfile)")
     p.add_argument("--ready-timeout", type=_positive_seconds, default=90.0, help="wall seconds for services to come up")
@@ -160,7 +165,10 @@ def _register_up(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
 
 
 def _params(args: argparse.Namespace, out: Path) -> dict[str, str]:
-    sim_extra = f"--odom-noise {args.odom_noise:g}" if args.odom_noise is not None else ""
+    extra = [f"--odom-noise {args.odom_noise:g}"] if args.odom_noise is not None else []
+    if getattr(args, "lockstep", False):
+        extra.append("--lag 0")
+    sim_extra = " ".join(extra)
     return {
         "robots": str(args.robots),
         "seed": str(args.seed),
@@ -224,6 +232,7 @@ def build_summary(
         "camera": args.camera,
         "obstacles": not args.no_obstacles,
         "odom_noise": args.odom_noise,
+        "lockstep": args.lockstep,
         "sim_seconds": round(sim_seconds, 4),
         "wall_seconds": round(wall, 3),
         "real_time_factor": round(sim_seconds / wall, 4) if wall > 0 else 0.0,

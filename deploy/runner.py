@@ -46,6 +46,8 @@ class RunnerError(Exception):
 def port_free(port: int) -> bool:
     """Whether a TCP listener could bind 127.0.0.1:`port` right now."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        # As the router's listener does: TIME_WAIT leftovers of a previous run do not count.
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind(("127.0.0.1", port))
         except OSError:
