@@ -35,6 +35,7 @@ from bus_schema.zconfig import DEFAULT_PORT, ZenohSettings
 from deploy import procfile
 from deploy.progress import MissionMonitor, PlainDisplay, RichDisplay, show
 from deploy.runner import SIMULATOR, Runner, RunnerConfig, RunResult, port_free, port_listening
+from deploy.strategies import installed_strategies
 
 log = logging.getLogger("auro.cli")
 
@@ -255,6 +256,9 @@ def build_summary(
 
 
 def cmd_up(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    strategies = installed_strategies()
+    if strategies and args.strategy not in strategies:
+        parser.error(f"--strategy must be one of {', '.join(strategies)}, got {args.strategy!r}")
     if not port_free(args.port):
         parser.error(f"--port {args.port}: 127.0.0.1:{args.port} is already in use (another `auro up` or router?)")
     try:

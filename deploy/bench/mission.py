@@ -20,7 +20,7 @@ from deploy.bench import launch, plot, results
 from deploy.bench.launch import MissionSpec
 from deploy.bench.results import ORACLE, run_name
 from deploy.cli import writable_dir_problem
-from services.controller.strategy import available_strategies
+from deploy.strategies import installed_strategies as available_strategies
 
 log = logging.getLogger("auro.bench")
 

@@ -21,7 +21,7 @@ from deploy.bench import args as a
 from deploy.bench import launch, probe
 from deploy.bench.launch import MissionSpec, PortPool
 from deploy.cli import writable_dir_problem
-from services.controller.strategy import available_strategies
+from deploy.strategies import installed_strategies as available_strategies
 
 
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:

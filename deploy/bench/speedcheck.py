@@ -27,7 +27,7 @@ from deploy.bench import args as a
 from deploy.bench import launch, probe
 from deploy.bench.launch import MissionSpec, PortPool
 from deploy.cli import writable_dir_problem
-from services.controller.strategy import available_strategies
+from deploy.strategies import installed_strategies as available_strategies
 
 COLOURS = ("red", "green", "blue")
 LONG_MISSION = 120.0  # [sim s] above this the default finite speed is 4, not 1 (wall time)

@@ -17,7 +17,7 @@ from services.controller.strategy import available_strategies
 
 def parse_args(argv: list[str] | None) -> tuple[ControllerSettings, ZenohSettings]:
     parser = argparse.ArgumentParser(prog="python -m services.controller", description=__doc__)
-    parser.add_argument("--robot", required=True, help="robot id, robot1 .. robot3")
+    parser.add_argument("--robot", required=True, help="robot id, robot1 .. robot3 (or only --list-strategies)")
     parser.add_argument("--robots", type=int, default=1, help="fleet size (1..3)")
     parser.add_argument("--strategy", default="seed", help=f"decision logic: {', '.join(available_strategies())}")
     parser.add_argument("--return-time", type=float, default=300.0, help="sim time after which robots go home [s]")
@@ -50,6 +50,12 @@ def parse_args(argv: list[str] | None) -> tuple[ControllerSettings, ZenohSetting
 
 
 def main(argv: list[str] | None = None) -> int:
+    if argv is None:
+        argv = sys.argv[1:]
+    if argv == ["--list-strategies"]:
+        # For tools that know the controller only by its command line (deploy, bench).
+        sys.stdout.write("\n".join(available_strategies()) + "\n")
+        return 0
     settings, zsettings = parse_args(argv)
     setup_logging("controller", settings.robot)
 
