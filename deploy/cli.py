@@ -33,6 +33,8 @@ from bus_schema.messages import Clock, EStop
 from bus_schema.world import MAX_ROBOTS, occupancy_grid, robot_ids
 from bus_schema.zconfig import DEFAULT_PORT, ZenohSettings
 from deploy import procfile
+from deploy.argtypes import positive_seconds as _positive_seconds
+from deploy.argtypes import speed as _speed
 from deploy.progress import MissionMonitor, PlainDisplay, RichDisplay, show
 from deploy.runner import SIMULATOR, Runner, RunnerConfig, RunResult, port_free, port_listening
 from deploy.strategies import installed_strategies
@@ -61,26 +63,6 @@ def _robots(text: str) -> int:
     return value
 
 
-def _positive_seconds(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a number of sim seconds, got {text!r}") from None
-    if not math.isfinite(value) or value <= 0:
-        raise argparse.ArgumentTypeError(f"must be a positive, finite number of sim seconds, got {text}")
-    return value
-
-
-def _speed(text: str) -> str:
-    if text == "max":
-        return text
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be 'max' or a positive real-time factor such as 1 or 4.5, got {text!r}") from None
-    if not math.isfinite(value) or value <= 0:
-        raise argparse.ArgumentTypeError(f"must be 'max' or a positive, finite real-time factor, got {text}")
-    return f"{value:g}"
 
 
 def _non_negative(text: str) -> float:

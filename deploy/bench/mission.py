@@ -15,7 +15,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from deploy.bench import args as a
+from deploy import argtypes as a
 from deploy.bench import launch, plot, results
 from deploy.bench.launch import MissionSpec
 from deploy.bench.results import ORACLE, run_name

@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from deploy.bench import args as a
+from deploy import argtypes as a
 from deploy.bench import launch, probe
 from deploy.bench.launch import MissionSpec, PortPool
 from deploy.cli import writable_dir_problem

@@ -22,8 +22,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from deploy import argtypes as a
 from deploy import procfile
-from deploy.bench import args as a
 from deploy.bench import launch, probe
 from deploy.bench.launch import MissionSpec, PortPool
 from deploy.cli import writable_dir_problem

@@ -1,4 +1,4 @@
-"""Argument types of the bench commands: argparse `type=` functions that raise
+"""Argument types of the `auro` commands: argparse `type=` functions that raise
 ArgumentTypeError with the reason, so bad values are refused before anything starts."""
 
 from __future__ import annotations
