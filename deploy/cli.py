@@ -133,7 +133,9 @@ def _register_up(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     p.add_argument("--speed", type=_speed, default="max", help="target real-time factor, or max (default %(default)s)")
     p.add_argument("--out", type=Path, default=Path("out"), help="output folder (default %(default)s)")
     p.add_argument("--camera", choices=CAMERAS, default="fast", help="camera mode: fast or render (default %(default)s)")
-    p.add_argument("--strategy", type=_word, default="seed", help="controller strategy (default %(default)s)")
+    p.add_argument(
+        "--strategy", type=_word, default="fleet", help="fleet, seed (the report's) or oracle (default %(default)s)"
+    )
     p.add_argument("--no-obstacles", action="store_true", help="remove the four static obstacles")
     p.add_argument("--odom-noise", type=_non_negative, default=None, help="odometry noise for the simulator (default: its own)")
     p.add_argument(

@@ -105,12 +105,12 @@ class TestUpRefusals:
         assert "has no 'simulator' entry" in err
 
     def test_defaults_match_the_design(self) -> None:
-        """Defaults: 1 robot, 300 s, seed 0, speed max, fast camera, out `out`, port 7447."""
+        """Defaults: 1 robot, 300 s, seed 0, speed max, fast camera, fleet strategy, out `out`, port 7447."""
         args = cli.build_parser().parse_args(["up"])
         assert (args.robots, args.duration, args.seed, args.speed, args.camera, args.out, args.port) == (
             1, 300.0, 0, "max", "fast", Path("out"), 7447,
         )  # fmt: skip
-        assert args.strategy == "seed" and args.no_obstacles is False and args.odom_noise is None
+        assert args.strategy == "fleet" and args.no_obstacles is False and args.odom_noise is None
 
     def test_placeholders_carry_the_flags(self, tmp_path: Path) -> None:
         """Flags become Procfile values: obstacles flag, odometry noise for the simulator, speed."""

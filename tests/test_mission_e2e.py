@@ -39,7 +39,7 @@ def start_mission(out: Path, port: int, robots: int, duration: float) -> subproc
     env["AURO_NAMESPACE"] = "e2e"
     command = [
         sys.executable, "-m", "deploy.cli", "up", "--robots", str(robots), "--duration", str(duration),
-        "--seed", "0", "--speed", "max", "--out", str(out), "--port", str(port),
+        "--seed", "0", "--speed", "max", "--out", str(out), "--port", str(port), "--strategy", "seed",
     ]  # fmt: skip
     return subprocess.Popen(command, cwd=ROOT, env=env, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
 
