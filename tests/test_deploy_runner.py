@@ -334,7 +334,7 @@ class TestAuroUp:
         assert summary["items"] == {"RED": {"count": 3, "value": 15}, "GREEN": {"count": 1, "value": 10},
                                     "BLUE": {"count": 0, "value": 0}}  # fmt: skip
         assert summary["restarts"] == {"router": 0, "svc-robot1": 0, "svc-robot2": 0, "solo": 0, "simulator": 0}
-        assert (summary["exit_reason"], summary["strategy"], summary["camera"]) == ("completed", "seed", "fast")
+        assert (summary["exit_reason"], summary["strategy"], summary["camera"]) == ("completed", "fleet", "fast")
         assert "score 25" in done.stdout
         assert str(fleet.out / "summary.json") in done.stdout and str(fleet.out / "log.csv") in done.stdout
         assert not (fleet.out / "log.csv").exists() and not (fleet.out / "recording.rrd").exists()
