@@ -10,7 +10,6 @@ import argparse
 import asyncio
 import json
 import logging
-import math
 import os
 import re
 import shutil
@@ -33,6 +32,8 @@ from bus_schema.messages import Clock, EStop
 from bus_schema.world import MAX_ROBOTS, occupancy_grid, robot_ids
 from bus_schema.zconfig import DEFAULT_PORT, ZenohSettings
 from deploy import procfile
+from deploy.argtypes import count
+from deploy.argtypes import non_negative as _non_negative
 from deploy.argtypes import positive_seconds as _positive_seconds
 from deploy.argtypes import speed as _speed
 from deploy.progress import MissionMonitor, PlainDisplay, RichDisplay, show
@@ -53,26 +54,9 @@ Command = Callable[[argparse.Namespace, argparse.ArgumentParser], int]
 # --- value parsing (argparse `type=` functions raise ArgumentTypeError with the reason) ---------
 
 
-def _robots(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a whole number 1..{MAX_ROBOTS}, got {text!r}") from None
-    if not 1 <= value <= MAX_ROBOTS:
-        raise argparse.ArgumentTypeError(f"must be 1..{MAX_ROBOTS}, got {value}")
-    return value
 
 
-
-
-def _non_negative(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
-    if not math.isfinite(value) or value < 0:
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
-    return value
+_robots = count(1, MAX_ROBOTS)
 
 
 def _port(text: str) -> int:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import threading
@@ -13,6 +14,8 @@ import zenoh
 
 from bus_schema.runtime import setup_logging
 from bus_schema.zconfig import DEFAULT_PORT, ConfigError, build_config, router_settings
+
+CLOSE_TIMEOUT = 5.0  # [s] wall
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -27,24 +30,36 @@ def main(argv: list[str] | None = None) -> int:
         config = build_config(router_settings(args.port, args.zenoh_config))
     except ConfigError as exc:
         parser.error(str(exc))
+    return serve(config, f"tcp/127.0.0.1:{args.port}", log)
+
+
+def serve(config: zenoh.Config, where: str, log: logging.Logger) -> int:
+    """Run a router session for `config` until SIGINT / SIGTERM; returns the exit code.
+
+    Shared by this router and deploy.secure.router (which starts from a config file).
+    """
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     try:
         session = zenoh.open(config)
     except zenoh.ZError as exc:
-        log.error("cannot start the router on port %d: %s", args.port, exc)
+        log.error("cannot start the router on %s: %s", where, exc)
         return 2
-    log.info("router listening on tcp/127.0.0.1:%d", args.port)
+    log.info("router listening on %s", where)
     # Poll: a signal delivered to one of zenoh's threads would not wake a bare wait().
     while not stop.wait(0.2):
         pass
-    closer = threading.Thread(target=session.close, daemon=True)
+    # Closing waits on the links' peers; bounded so that a stuck peer cannot keep the router up.
+    closer = threading.Thread(target=session.close, name="close", daemon=True)
     closer.start()
-    closer.join(5.0)  # never hang the shutdown on a stuck link
-    logging.getLogger("auro.router").info("router stopped")
+    closer.join(CLOSE_TIMEOUT)
+    if closer.is_alive():
+        log.warning("session did not close within %.0f s; exiting anyway", CLOSE_TIMEOUT)
+        logging.shutdown()
+        os._exit(0)
+    log.info("router stopped")
     return 0
-
 
 if __name__ == "__main__":
     sys.exit(main())

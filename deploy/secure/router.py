@@ -12,19 +12,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import os
-import signal
 import sys
-import threading
 from pathlib import Path
 
 import zenoh
 
 from bus_schema.runtime import setup_logging
 from bus_schema.zconfig import ConfigError, ZenohSettings, build_config
-
-CLOSE_TIMEOUT = 5.0  # [s] wall
+from deploy.router import serve
 
 
 def _endpoints(config: zenoh.Config, key: str) -> tuple[str, ...]:
@@ -66,29 +62,8 @@ def main(argv: list[str] | None = None) -> int:
         config = build_config(settings)
     except ConfigError as exc:
         parser.error(str(exc))
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    try:
-        session = zenoh.open(config)
-    except zenoh.ZError as exc:
-        log.error("cannot start the router from %s: %s", args.zenoh_config, exc)
-        return 2
-    log.info("router listening on %s, linked to %s", ", ".join(settings.listen), ", ".join(settings.connect) or "nothing")
-    # Poll: a signal that lands on one of zenoh's threads would never wake a bare wait().
-    while not stop.wait(0.2):
-        pass
-    # Closing waits on the links' peers; bounded so that a stuck peer cannot keep the router up.
-    closer = threading.Thread(target=session.close, name="close", daemon=True)
-    closer.start()
-    closer.join(CLOSE_TIMEOUT)
-    if closer.is_alive():
-        log.warning("session did not close within %.0f s; exiting anyway", CLOSE_TIMEOUT)
-        logging.shutdown()
-        os._exit(0)
-    log.info("router stopped")
-    return 0
-
+    where = f"{', '.join(settings.listen)}, linked to {', '.join(settings.connect) or 'nothing'}"
+    return serve(config, where, log)
 
 if __name__ == "__main__":
     sys.exit(main())
