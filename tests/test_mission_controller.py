@@ -37,6 +37,7 @@ from services.item_assessment.assess import assess
 
 ROBOT = "robot1"
 GREEN = Item(x=60, y=-20, diameter=50, colour=Colour.GREEN, value=10)
+POSE_FROM = 0.5  # sim time [s] of the first pose, after five rounds of detections and holders
 
 
 class World:
@@ -61,10 +62,14 @@ class World:
             self.now = round(self.now + 0.01, 6)
             self.bus.publish(keys.CLOCK, Clock(stamp=self.now))
             if round(self.now * 100) % 10 == 0:
-                self.bus.publish(keys.pose(ROBOT), RobotPose(stamp=self.now, x=-3.0, y=0.5, yaw=0.2))
                 self.bus.publish(keys.items(ROBOT), ItemList(stamp=self.now, items=self.items))
                 holders = ItemHolders(stamp=self.now, data=[ItemHolder(robot_id=ROBOT, holding_item=False)])
                 self.bus.publish(keys.ITEM_HOLDERS, holders)
+                # The pose starts last: the FSM acts once it has a pose, and zenoh delivers each
+                # subscription on its own thread, so a pose sent with the first detections can
+                # overtake them and send the robot searching before it has seen the item.
+                if self.now >= POSE_FROM:
+                    self.bus.publish(keys.pose(ROBOT), RobotPose(stamp=self.now, x=-3.0, y=0.5, yaw=0.2))
             await asyncio.sleep(0.002)
 
 
