@@ -296,8 +296,15 @@ class ItemTruth(Message):
     value: int = Field(ge=0)
     x: Coord
     y: Coord
-    cluster: int = Field(ge=0)
+    cluster: int = Field(ge=0, description="index of the cluster it respawns in (swaps exchange it)")
     held_by: RobotId | None = None
+
+
+class ClusterTruth(Message):
+    index: int = Field(ge=0)
+    colour: Colour = Field(description="the colour the cluster was seeded with")
+    x: Coord = Field(description="centre [m]")
+    y: Coord = Field(description="centre [m]")
 
 
 class SimTruth(Message):
@@ -305,6 +312,7 @@ class SimTruth(Message):
     robots: list[RobotTruth] = Field(max_length=16)
     items: list[ItemTruth] = Field(max_length=512)
     score: int = Field(ge=0)
+    clusters: list[ClusterTruth] = Field(default_factory=list, max_length=64, description="respawn clusters")
 
 
 class MissionInfo(Message):

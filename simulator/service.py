@@ -25,6 +25,7 @@ from bus_schema.codec import DecodeError, decode
 from bus_schema.messages import (
     CameraFrame,
     Clock,
+    ClusterTruth,
     EStop,
     Item,
     ItemHolder,
@@ -293,7 +294,9 @@ class Publisher:
             ItemTruth(item_id=i.item_id, colour=i.colour, value=i.value, x=i.x, y=i.y, cluster=i.cluster, held_by=i.held_by)
             for i in sim.rules.items
         ]
-        self.bus.publish(keys.SIM_TRUTH, SimTruth(stamp=sim.time, robots=robots, items=items, score=sim.rules.score))
+        clusters = [ClusterTruth(index=c.index, colour=c.colour, x=c.x, y=c.y) for c in sim.rules.clusters]
+        truth = SimTruth(stamp=sim.time, robots=robots, items=items, score=sim.rules.score, clusters=clusters)
+        self.bus.publish(keys.SIM_TRUTH, truth)
 
 
 class Every:

@@ -102,6 +102,8 @@ class TestSimulatorProcess:
         assert truth.stamp == pytest.approx(3.0)
         assert [r.robot_id for r in truth.robots] == ["robot1", "robot2"]
         assert truth.robots[0].x == pytest.approx(-3.5 + final1.x, abs=1e-6)
+        assert sorted(c.index for c in truth.clusters) == list(range(6))
+        assert {i.cluster for i in truth.items} == set(range(6))
         assert len(subs["holders"].value.data) == 2
         assert subs["mission"].value.seed == 4 and subs["mission"].value.robots == 2
         scan = per_robot["scan-robot1"].value
