@@ -401,7 +401,8 @@ async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Eve
 
     def on_estop(env: Envelope[EStop]) -> None:
         if env.msg.engaged != sim.estop:
-            log.warning("e-stop %s by %r", "ENGAGED" if env.msg.engaged else "released", env.msg.source)
+            state = "ENGAGED" if env.msg.engaged else "released"
+            log.warning("e-stop %s by %r at sim %.3f s (sent at %.3f s)", state, env.msg.source, sim.time, env.msg.stamp)
         sim.estop = env.msg.engaged
 
     estop.on_update.append(on_estop)

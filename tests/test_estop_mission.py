@@ -2,13 +2,16 @@
 while it is engaged, and navigation and the mission resume after release.
 
 The stop latency is measured from the simulator's own odometry twist (50 Hz): from the sim time
-the stop was sent at to the first odometry sample of each robot with zero twist.
+the simulator received the stop at (its log line) to the first odometry sample of each robot with
+zero twist. The time the message spends on the bus is sim time too at `--speed max` (20 ms of
+delivery is 0.2 s of sim time at 10x), so the latency from sending is printed, not bounded.
 """
 
 from __future__ import annotations
 
 import asyncio
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -62,7 +65,8 @@ async def drive_estop(bus: Bus, monitor: MissionMonitor, seen: Observed) -> None
 
 class TestEmergencyStop:
     async def test_engaging_halts_every_robot_within_a_tenth_of_a_second_and_release_resumes(self, tmp_path: Path) -> None:
-        """Stop latency <= 0.1 sim s per robot, no motion while engaged, motion and a complete mission after release."""
+        """Stop latency <= 0.1 sim s per robot after the stop arrives, no motion while engaged, motion and a
+        complete mission after release."""
         seen = Observed()
         options = ChaosOptions(
             out=tmp_path, duration=30.0, kills=0, robots=ROBOTS, seed=4, port=free_port(), namespace="estop",
@@ -72,20 +76,26 @@ class TestEmergencyStop:
         assert report.result.exit_code == 0
         assert seen.engaged_at is not None and seen.released_at is not None
         engaged, released = seen.engaged_at, seen.released_at
+        sim_log = (tmp_path / "logs" / "simulator.log").read_text(encoding="utf-8")
+        match = re.search(r"e-stop ENGAGED by 'test' at sim ([0-9.]+) s", sim_log)
+        assert match, "the simulator did not log receiving the e-stop"
+        received = float(match.group(1))
+        assert received >= engaged - 0.01
 
-        latencies = {}
+        latencies, from_sending = {}, {}
         for robot, samples in seen.odom.items():
             after = [(t, v, w) for t, v, w in samples if t >= engaged]
             stopped = next(t for t, v, w in after if v == 0.0 and w == 0.0)
-            latencies[robot] = round(stopped - engaged, 3)
+            latencies[robot] = round(stopped - received, 3)
+            from_sending[robot] = round(stopped - engaged, 3)
             held = [(t, v, w) for t, v, w in after if stopped <= t < released]
             assert all(v == 0.0 and w == 0.0 for _, v, w in held), robot
             assert any(abs(v) > 0.05 for t, v, _ in samples if t > released), f"{robot} never moved after release"
-        print(f"stop latency [sim s]: {latencies}")
+        print(f"stop latency [sim s] after arrival: {latencies}; after sending: {from_sending}")
         assert all(lat <= STOP_BOUND for lat in latencies.values()), latencies
 
         # Ground truth agrees: nobody moves between the stop and the release.
-        still = [s for s in seen.truth if engaged + STOP_BOUND + 0.05 <= s.stamp < released]
+        still = [s for s in seen.truth if received + STOP_BOUND + 0.05 <= s.stamp < released]
         assert len(still) >= 20
         for robot in robot_ids(ROBOTS):
             poses = [(r.x, r.y) for s in still for r in s.robots if r.robot_id == robot]
