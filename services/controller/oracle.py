@@ -35,10 +35,7 @@ from bus_schema import keys
 from bus_schema.messages import (
     Colour,
     FleetState,
-    ItemHolders,
     MissionInfo,
-    NavPlan,
-    RobotPose,
     SimTruth,
 )
 from services.controller.fleet import FleetParams, FleetStrategy, State
@@ -130,14 +127,13 @@ class OracleStrategy(FleetStrategy):
     """The fleet strategy on ground truth (benchmarks only; see the module docstring)."""
 
     name = "oracle"
+    # The fleet's inputs with the truth in place of the world model's map and coverage.
+    # The fleet's inputs, with the truth in place of the world model's map and coverage.
     extra_inputs: ClassVar[dict[str, tuple[str, type[BaseModel]]]] = {
-        "truth": (keys.SIM_TRUTH, SimTruth),
-        "mission": (keys.SIM_MISSION, MissionInfo),
-        "fleet": (keys.ALL_FLEET_STATES, FleetState),
-        "holders": (keys.ITEM_HOLDERS, ItemHolders),
-        "poses": (keys.ALL_POSES, RobotPose),
-        "plans": (keys.ALL_PLANS, NavPlan),
+        name: spec for name, spec in FleetStrategy.extra_inputs.items() if name not in ("world", "coverage")
     }
+    extra_inputs["truth"] = (keys.SIM_TRUTH, SimTruth)
+    extra_inputs["mission"] = (keys.SIM_MISSION, MissionInfo)
 
     def __init__(
         self,
