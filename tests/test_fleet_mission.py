@@ -1,6 +1,7 @@
-"""A real `auro up --strategy fleet` mission with two robots: it scores, the shared world model
-publishes its map, and no item is ever claimed by two robots at once (by id, nor two ids that
-are one physical item per ground truth)."""
+"""Real two-robot missions. `auro up --strategy fleet`: it scores, the shared world model publishes
+its map, and no item is ever claimed by two robots at once (by id, nor two ids that are one
+physical item per ground truth). `--strategy oracle`: it scores, and its claims, settled between
+the robots without a world model, never overlap either."""
 
 from __future__ import annotations
 
@@ -65,12 +66,12 @@ class Watch:
                     self.overlaps.append(f"true item {true_id} claimed by {owner[true_id]} and {robot} at {stamp:.2f}")
 
 
-def start_mission(out: Path, port: int) -> subprocess.Popen[bytes]:
+def start_mission(out: Path, port: int, strategy: str = "fleet", duration: float = DURATION) -> subprocess.Popen[bytes]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("AURO_")}
     env["AURO_NAMESPACE"] = "fleet"
     command = [
-        sys.executable, "-m", "deploy.cli", "up", "--robots", "2", "--duration", str(DURATION), "--seed", "3",
-        "--speed", "max", "--out", str(out), "--port", str(port), "--strategy", "fleet",
+        sys.executable, "-m", "deploy.cli", "up", "--robots", "2", "--duration", str(duration), "--seed", "3",
+        "--speed", "max", "--out", str(out), "--port", str(port), "--strategy", strategy,
     ]  # fmt: skip
     return subprocess.Popen(command, cwd=ROOT, env=env, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
 
@@ -105,6 +106,36 @@ async def test_fleet_mission_scores_and_never_double_claims(tmp_path: Path) -> N
     assert summary["score"] > 0
     assert summary["restarts"].get("world_model", 0) == 0
     assert watch.maps > 10, "the world model published no map"
+    assert watch.claimed_ever, "no robot ever claimed an item"
+    assert set(watch.claims) == {"robot1", "robot2"}
+    assert watch.overlaps == []
+
+
+ORACLE_DURATION = 90.0  # the oracle's first deliveries come after upgrade trips of about a minute
+
+
+async def test_oracle_mission_scores_and_never_double_claims(tmp_path: Path) -> None:
+    """Two oracle robots for 90 s: both warn that they read ground truth, the score is positive,
+    and no item id (true ids here) is claimed by both at once."""
+    port = free_port()
+    proc = start_mission(tmp_path, port, "oracle", ORACLE_DURATION)
+    watch = Watch()
+    try:
+        async with Bus.open(ZenohSettings(connect=(f"tcp/127.0.0.1:{port}",), namespace="fleet")) as bus:
+            bus.latest(keys.ALL_FLEET_STATES, FleetState).on_update.append(watch.on_state)
+            output, _ = await asyncio.to_thread(proc.communicate, timeout=240 + ORACLE_DURATION)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGTERM)
+            proc.wait(30)
+    text = output.decode(errors="replace")
+    assert proc.returncode == 0, text[-3000:]
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["strategy"] == "oracle"
+    assert summary["score"] > 0
+    for robot in ("robot1", "robot2"):
+        log = (tmp_path / "logs" / f"controller-{robot}.log").read_text(encoding="utf-8")
+        assert "READS GROUND TRUTH" in log, robot
     assert watch.claimed_ever, "no robot ever claimed an item"
     assert set(watch.claims) == {"robot1", "robot2"}
     assert watch.overlaps == []
