@@ -4,6 +4,7 @@ and the claims arbiter (pure, no bus). Detections come from the simulator's own 
 from __future__ import annotations
 
 import math
+import random
 
 import numpy as np
 import pytest
@@ -14,6 +15,7 @@ from services.world_model import camera
 from services.world_model.fusion import WorldModel, nearest_centre
 from services.world_model.history import PoseHistory
 from simulator import detection
+from simulator.engine import SimConfig, Simulation
 
 Pose = tuple[float, float, float]
 
@@ -107,6 +109,55 @@ class TestFusion:
             assert model.snapshot(), f"removed early after {k} misses"
             model.observe("robot1", 1.1 + 0.1 * k, pose, [])
         assert model.snapshot() == []
+
+    def test_two_items_whose_blobs_merge_are_both_kept(self) -> None:
+        """Two reds 0.3 m apart in depth and 0.1 m aside merge into one concave blob that the
+        detector drops: neither the farther nor the nearer one is counted as missed."""
+        items = [(-1.8, 0.0, Colour.RED), (-1.5, 0.1, Colour.RED)]
+        model = WorldModel(coverage=False)
+        side = (-1.65, -1.2, math.pi / 2)  # both in view, apart
+        for k in range(3):
+            model.observe("robot1", 1.0 + 0.1 * k, side, detect(side, items))
+        assert len(model.snapshot()) == 2
+        behind = (-3.0, 0.0, 0.0)  # one behind the other
+        assert detect(behind, items) == [] and len(detect(behind, items[:1])) == 1
+        for k in range(3 * model.params.misses_to_remove):
+            model.observe("robot1", 2.0 + 0.1 * k, behind, detect(behind, items))
+        assert len(model.snapshot()) == 2, model.removed
+
+    def test_a_static_layout_keeps_its_items_while_a_robot_wanders(self) -> None:
+        """Seed 100's 23 items never move while one robot wanders among them for 150 s of camera
+        frames (the simulator's own detector): almost no real item is dropped as unseen (1 seen
+        here; the rule without the blob-merge excuse above dropped 20)."""
+        sim = Simulation(SimConfig(robots=1, seed=100))
+        model = WorldModel(coverage=False)
+        rng = random.Random(100)
+        x, y, yaw = world.start_pose("robot1", 1)
+        goal: tuple[float, float] | None = None
+        try:
+            for k in range(1500):
+                if goal is None or math.hypot(goal[0] - x, goal[1] - y) < 0.2:
+                    goal = (rng.uniform(-3.5, 3.0), rng.uniform(-2.8, 2.8))
+                    if world.distance_to_static(*goal, True) < 0.35:
+                        goal = None
+                        continue
+                turn = math.remainder(math.atan2(goal[1] - y, goal[0] - x) - yaw, 2 * math.pi)
+                yaw += max(-0.1, min(0.1, turn))
+                if abs(turn) < 0.3:
+                    nx, ny = x + 0.02 * math.cos(yaw), y + 0.02 * math.sin(yaw)
+                    if world.distance_to_static(nx, ny, True) > 0.25:
+                        x, y = nx, ny
+                    else:
+                        goal = None
+                sim.teleport("robot1", (x, y, yaw))
+                found = sim.detect_fast("robot1")
+                frame = [Item(x=d.x, y=d.y, diameter=d.diameter, colour=d.colour, value=d.value) for d in found]
+                model.observe("robot1", 0.1 * k, (x, y, yaw), frame)
+        finally:
+            sim.close()
+        unseen = [why for _, why in model.removed if why.startswith("not seen")]
+        assert len(unseen) <= 5, unseen
+        print(f"real items dropped as unseen: {len(unseen)}")
 
     def test_an_item_behind_an_obstacle_or_out_of_view_is_kept(self) -> None:
         """No detection means nothing where the camera cannot see: behind the cylinder, behind the robot."""

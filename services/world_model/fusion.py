@@ -318,7 +318,7 @@ class WorldModel:
                 continue  # too uncertain to say where to look
             rng = math.hypot(t.x - cam[0], t.y - cam[1])
             bearing = math.atan2(t.y - cam[1], t.x - cam[0])
-            if self._hidden_by_item(cam, rng, bearing, detected):
+            if self._hidden_by_item(cam, t, rng, bearing, detected):
                 continue
             t.misses += 1
             limit = p.ghost_misses if t.predicted else p.misses_to_remove
@@ -326,12 +326,25 @@ class WorldModel:
                 self._remove(t.track_id, "not seen where expected")
 
     def _hidden_by_item(
-        self, cam: tuple[float, float, float], rng: float, bearing: float, detected: Sequence[tuple[float, float, float]]
+        self,
+        cam: tuple[float, float, float],
+        track: Track,
+        rng: float,
+        bearing: float,
+        detected: Sequence[tuple[float, float, float]],
     ) -> bool:
-        """A nearer item (detected now, or tracked) overlapping in the image may hide or spoil it."""
+        """Another item overlapping it in the image may hide or spoil it: a nearer one (detected
+        now, or tracked) of any colour bites into its disc or covers it, and a tracked one of its
+        own colour, nearer or farther, merges with it into one blob that the detector may drop
+        as concave (`simulator.detection.resolve_overlaps` is the model)."""
         width = math.asin(min(1.0, camera.ITEM_RADIUS / max(rng, 0.1)))
         others = [(x, y) for x, y, r in detected if r < rng - 0.05]
-        others += [(t.x, t.y) for t in self.tracks.values() if math.hypot(t.x - cam[0], t.y - cam[1]) < rng - 0.05]
+        others += [
+            (t.x, t.y) for t in self.tracks.values()
+            if t is not track and not t.predicted
+            and (math.hypot(t.x - cam[0], t.y - cam[1]) < rng - 0.05
+                 or (t.colour == track.colour and math.hypot(t.x - track.x, t.y - track.y) > 0.05))
+        ]  # fmt: skip
         for x, y in others:
             r = math.hypot(x - cam[0], y - cam[1])
             b = math.atan2(y - cam[1], x - cam[0])
