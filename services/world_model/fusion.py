@@ -6,8 +6,9 @@ error grows with distance squared, bearing error is small; see `camera`), matche
 the track with the smallest Mahalanobis distance inside a gate and fused by the information
 filter, so views from different robots triangulate an item far better than one range estimate.
 A track in a camera's reliable view (in range, inside the frustum, unoccluded by the map, other
-robots or nearer items) that is not detected gathers misses and is removed after a few; a fresh
-detection clears them.
+robots or nearer items, and not overlapping another item of its colour in the image, which the
+detector may merge into a dropped concave blob) that is not detected gathers misses and is
+removed after a few; a fresh detection clears them.
 
 Events: item_holders transitions are exact, so they act at once: a pickup removes the nearest
 track of the picked colour at the robot, a swap removes the picked one and adds the dropped one
