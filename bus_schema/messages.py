@@ -146,6 +146,19 @@ class ItemLog(Message):
     total_value: int = Field(ge=0)
 
 
+class ItemLogHistoryRequest(Message):
+    """Ask the simulator for the item logs it published after sim time `after` (a restarted
+    logger fills a gap with it)."""
+
+    after: Stamp = Field(description="only item logs stamped later than this [sim s]")
+    limit: int = Field(5000, ge=1, le=5000, description="most item logs in one reply")
+
+
+class ItemLogHistory(Message):
+    items: list[ItemLog] = Field(max_length=5000, description="in sim-time order")
+    more: bool = Field(description="later item logs remain: ask again after the last stamp")
+
+
 # --- navigation (NavigateToPose over the bus) ---------------------------------------------
 
 

@@ -38,6 +38,7 @@ from bus_schema.messages import (
     ItemHolders,
     ItemList,
     ItemLog,
+    ItemLogHistoryRequest,
     LaserScan,
     MissionInfo,
     NavCancel,
@@ -237,6 +238,7 @@ def targets(robots: int) -> list[Target]:
         Target(keys.ESTOP, EStop), Target(keys.SIM_TRUTH, SimTruth), Target(keys.SIM_MISSION, MissionInfo),
         Target(keys.SVC_ITEM_ASSESSMENT, ItemAssessmentRequest, query=True),
         Target(keys.SVC_RANDOM_GOAL, RandomGoalRequest, query=True),
+        Target(keys.SIM_ITEM_LOG_HISTORY, ItemLogHistoryRequest, query=True),
     ]  # fmt: skip
     for robot in robot_ids(robots):
         found += [

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import base64
+import bisect
 import contextlib
 import logging
 import math
@@ -32,6 +33,8 @@ from bus_schema.messages import (
     ItemHolders,
     ItemList,
     ItemLog,
+    ItemLogHistory,
+    ItemLogHistoryRequest,
     ItemTruth,
     LaserScan,
     MissionInfo,
@@ -177,6 +180,9 @@ class Publisher:
         # Every item log of the mission stays in the publisher's cache, so a logger restarted
         # mid-mission (or cut off by a router restart) recovers the rows it missed.
         self._log_history = min(int(settings.duration / world.ITEM_RULE_PERIOD) + 16, ITEM_LOG_HISTORY_MAX)
+        # The same item logs, served on `sim/item_log_history` for a logger whose replay from
+        # the cache did not come (the cache's history can lose the race with live samples).
+        self.item_logs: list[ItemLog] = []
 
     def clock(self) -> None:
         # Every step: skip validation, the stamp is ours and finite by construction.
@@ -257,21 +263,27 @@ class Publisher:
         self.bus.publish(keys.ITEM_HOLDERS, ItemHolders(stamp=stamp, data=holders))
         t = rules.tally
         r, g, b = COLOUR_ORDER
-        self.bus.publish_kept(
-            keys.ITEM_LOG,
-            ItemLog(
-                stamp=stamp,
-                red_count=t.counts[r],
-                green_count=t.counts[g],
-                blue_count=t.counts[b],
-                total_count=t.total_count,
-                red_value=t.values[r],
-                green_value=t.values[g],
-                blue_value=t.values[b],
-                total_value=t.total_value,
-            ),
-            self._log_history,
+        item_log = ItemLog(
+            stamp=stamp,
+            red_count=t.counts[r],
+            green_count=t.counts[g],
+            blue_count=t.counts[b],
+            total_count=t.total_count,
+            red_value=t.values[r],
+            green_value=t.values[g],
+            blue_value=t.values[b],
+            total_value=t.total_value,
         )
+        self.item_logs.append(item_log)
+        if len(self.item_logs) > 2 * self._log_history:
+            del self.item_logs[: -self._log_history]
+        self.bus.publish_kept(keys.ITEM_LOG, item_log, self._log_history)
+
+    def item_log_history(self, request: ItemLogHistoryRequest) -> ItemLogHistory:
+        """The item logs stamped after `request.after`, oldest first, at most `request.limit`."""
+        start = bisect.bisect_right(self.item_logs, request.after, key=lambda m: m.stamp)
+        chunk = self.item_logs[start : start + request.limit]
+        return ItemLogHistory(items=chunk, more=start + len(chunk) < len(self.item_logs))
 
     def truth(self) -> None:
         sim = self.sim
@@ -393,6 +405,7 @@ async def run_simulator(bus: Bus, settings: Settings, stop: asyncio.Event) -> No
 
 async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Event) -> None:
     out = Publisher(bus, sim, settings)
+    bus.serve(keys.SIM_ITEM_LOG_HISTORY, ItemLogHistoryRequest, out.item_log_history)
     wake = asyncio.Event()
 
     acks: dict[str, float] = {}

@@ -23,6 +23,8 @@ from bus_schema.messages import (
     ItemHolders,
     ItemList,
     ItemLog,
+    ItemLogHistory,
+    ItemLogHistoryRequest,
     LaserScan,
     MissionInfo,
     Odometry,
@@ -86,6 +88,11 @@ class TestSimulatorProcess:
             odom = await per_robot["odom-robot1"].first(5)
             moved_at = odom.stamp
             assert keys.alive("simulator") in alive.tokens
+            # Paced by us, the simulator waits at about 2 s: its item log history pages by stamp.
+            history = await bus.query(
+                keys.SIM_ITEM_LOG_HISTORY, ItemLogHistoryRequest(after=1.0, limit=5), ItemLogHistory, timeout=5.0
+            )
+            assert [m.stamp for m in history.items] == pytest.approx([1.1, 1.2, 1.3, 1.4, 1.5]) and history.more
             await clock.sleep_until(3.0)
             assert await wait_exit(proc, 30) == 0
         finally:

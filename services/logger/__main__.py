@@ -12,8 +12,8 @@ import time
 from pathlib import Path
 
 from bus_schema import keys
-from bus_schema.bus import Bus, RateLimitedLog
-from bus_schema.messages import ItemLog
+from bus_schema.bus import Bus, QueryError, RateLimitedLog
+from bus_schema.messages import ItemLog, ItemLogHistory, ItemLogHistoryRequest
 from bus_schema.runtime import run, setup_logging
 from bus_schema.world import ITEM_RULE_PERIOD
 from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_from_args
@@ -25,6 +25,7 @@ HISTORY = 100_000  # cached item logs to ask the simulator for after a (re)start
 REORDER = 0.5  # [s] wall a row waits for earlier rows that arrive late (history replay vs live)
 REPLAY_WAIT = 15.0  # [s] wall a restarted logger holds rows that leave a gap, for the history replay
 GAP = ITEM_RULE_PERIOD + 1e-3  # [sim s] rows further apart than one item-log tick leave a gap
+ASK_PERIOD = 1.0  # [s] wall between asks for the simulator's item log history while a gap stays
 
 
 async def record(bus: Bus, out: Path, stop: asyncio.Event) -> None:
@@ -34,7 +35,9 @@ async def record(bus: Bus, out: Path, stop: asyncio.Event) -> None:
     (or cut off by a router restart) writes the rows it missed; rows already in the file are
     skipped, implausible messages are logged (rate-limited) and dropped. The replay may arrive
     after newer live messages, so rows pass through a short reorder buffer (by sim time), and a
-    restarted logger holds them until the replay shows up (bounded by REPLAY_WAIT).
+    restarted logger holds them until the replay shows up (bounded by REPLAY_WAIT). The cache's
+    replay can lose the race with live samples and never come, so while a gap stays the logger
+    also asks the simulator's `sim/item_log_history` queryable for what follows its last row.
     """
     sub = bus.reliable(keys.ITEM_LOG, ItemLog, maxsize=HISTORY, history=HISTORY)
     refused = RateLimitedLog(log)
@@ -68,6 +71,27 @@ async def record(bus: Bus, out: Path, stop: asyncio.Event) -> None:
                 return False
             return pending[0][0] > recovered + GAP
 
+        next_ask = 0.0
+        asking: asyncio.Task[None] | None = None
+
+        async def ask_history(after: float, until: float) -> None:
+            """Fetch the simulator's item logs stamped in (after, until) [sim s], the gap before
+            the first live row held, into the reorder buffer (later ones come live)."""
+            try:
+                while True:
+                    reply = await bus.query(
+                        keys.SIM_ITEM_LOG_HISTORY, ItemLogHistoryRequest(after=after), ItemLogHistory, timeout=2.0
+                    )
+                    for msg in reply.items:
+                        if msg.stamp < until - 1e-6:
+                            heapq.heappush(pending, (msg.stamp, next(arrivals), time.monotonic(), msg))
+                    if not reply.more or not reply.items or reply.items[-1].stamp >= until:
+                        break
+                    after = reply.items[-1].stamp
+                log.info("item log history after sim %.3f s fetched from the simulator", after)
+            except QueryError as exc:
+                refused.warning("history", "item log history unavailable: %s", exc)
+
         def flush(everything: bool = False) -> None:
             now = time.monotonic()
             while pending and (everything or (not holding(now) and now - pending[0][2] >= REORDER)):
@@ -80,11 +104,17 @@ async def record(bus: Bus, out: Path, stop: asyncio.Event) -> None:
                     heapq.heappush(pending, (env.msg.stamp, next(arrivals), time.monotonic(), env.msg))
                 except TimeoutError:
                     pass
+                now = time.monotonic()
+                if recovered is not None and holding(now) and now >= next_ask and (asking is None or asking.done()):
+                    next_ask = now + ASK_PERIOD
+                    asking = asyncio.create_task(ask_history(recovered, pending[0][0]))
                 flush()
                 if time.monotonic() - last_sync >= 1.0:
                     csv.sync()
                     last_sync = time.monotonic()
         finally:
+            if asking is not None:
+                asking.cancel()
             # On stop (the runtime cancels this task) write what already arrived, then close.
             while (queued := sub.get_nowait()) is not None:
                 heapq.heappush(pending, (queued.msg.stamp, next(arrivals), 0.0, queued.msg))
