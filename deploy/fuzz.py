@@ -118,6 +118,7 @@ EXAMPLES: dict[type[BaseModel], dict[str, Any]] = {
     NavPlan: {"stamp": 1.0, "goal_id": "fuzz-1", "points": [[0.0, 0.0], [0.5, 0.5]]},
     ItemAssessmentRequest: {"items": [_ITEM], "previous_value": 0, "value_threshold": 0},
     RandomGoalRequest: {"robot_id": "robot1", "x": -3.5, "y": 0.0, "yaw": 0.0},
+    ItemLogHistoryRequest: {"after": 0.0, "limit": 10},
     FsmState: {
         "stamp": 1.0,
         "robot_id": "robot1",
