@@ -64,6 +64,7 @@ class TestMalformedPayloads:
         for i, payload in enumerate(BAD_PAYLOADS.values()):
             bus2.publish(keys.odom("robot1"), GOOD.model_copy(update={"stamp": float(i)}))
             bus2.put_raw(keys.odom("robot1"), payload)
+            await asyncio.sleep(0.005)  # odometry is a dropping stream: no burst for a loaded router to drop
         bus2.publish(keys.odom("robot1"), GOOD.model_copy(update={"stamp": 99.0}))
         stamps = [(await sub.recv(10)).msg.stamp for _ in range(len(BAD_PAYLOADS) + 1)]
         assert stamps == [*map(float, range(len(BAD_PAYLOADS))), 99.0]

@@ -3,6 +3,7 @@ refuse malformed requests with BAD_REQUEST, and the pure services never fail on 
 
 from __future__ import annotations
 
+import asyncio
 import json
 import logging
 
@@ -70,6 +71,7 @@ class TestOnTheBus:
         with caplog.at_level(logging.WARNING, logger="auro.bus.rejected"):
             for payload in corpus:
                 bus.put_raw(keys.ESTOP, payload)
+                await asyncio.sleep(0.005)  # raw puts drop under congestion: no burst to lose
             bus.publish(keys.ESTOP, EStop(engaged=True, source="valid"))
             msg = await sub.next(10)
         while sub.rejected + sub.received < len(corpus) + 1:  # the valid one may overtake late drops
