@@ -12,8 +12,10 @@ import os
 import signal
 import subprocess
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import pytest
 from conftest import ROOT, free_port
@@ -76,32 +78,44 @@ def start_mission(out: Path, port: int, strategy: str = "fleet", duration: float
     return subprocess.Popen(command, cwd=ROOT, env=env, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
 
 
-async def test_fleet_mission_scores_and_never_double_claims(tmp_path: Path) -> None:
-    """Two fleet robots for 60 s: the score is positive and claims never overlap."""
+async def run_watched(
+    out: Path, strategy: str, duration: float, watch: Watch, subscribe: Callable[[Bus], None] = lambda bus: None
+) -> dict[str, Any]:
+    """Run a two-robot mission, feeding every FleetState (and whatever `subscribe` declares) to
+    `watch`; assert it exits 0 and return its summary."""
     port = free_port()
-    proc = start_mission(tmp_path, port)
-    watch = Watch()
+    proc = start_mission(out, port, strategy, duration)
     try:
         async with Bus.open(ZenohSettings(connect=(f"tcp/127.0.0.1:{port}",), namespace="fleet")) as bus:
-
-            def on_world(env: Envelope[WorldItems]) -> None:
-                watch.world = env.msg
-                watch.maps += 1
-
-            def on_truth(env: Envelope[SimTruth]) -> None:
-                watch.truth = env.msg
-
-            bus.latest(keys.WORLD_ITEMS, WorldItems).on_update.append(on_world)
-            bus.latest(keys.SIM_TRUTH, SimTruth).on_update.append(on_truth)
             bus.latest(keys.ALL_FLEET_STATES, FleetState).on_update.append(watch.on_state)
-            output, _ = await asyncio.to_thread(proc.communicate, timeout=240 + DURATION)
+            subscribe(bus)
+            output, _ = await asyncio.to_thread(proc.communicate, timeout=240 + duration)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGTERM)
             proc.wait(30)
     text = output.decode(errors="replace")
     assert proc.returncode == 0, text[-3000:]
-    summary = json.loads((tmp_path / "summary.json").read_text())
+    summary: dict[str, Any] = json.loads((out / "summary.json").read_text())
+    return summary
+
+
+async def test_fleet_mission_scores_and_never_double_claims(tmp_path: Path) -> None:
+    """Two fleet robots for 60 s: the score is positive and claims never overlap."""
+    watch = Watch()
+
+    def on_world(env: Envelope[WorldItems]) -> None:
+        watch.world = env.msg
+        watch.maps += 1
+
+    def on_truth(env: Envelope[SimTruth]) -> None:
+        watch.truth = env.msg
+
+    def subscribe(bus: Bus) -> None:
+        bus.latest(keys.WORLD_ITEMS, WorldItems).on_update.append(on_world)
+        bus.latest(keys.SIM_TRUTH, SimTruth).on_update.append(on_truth)
+
+    summary = await run_watched(tmp_path, "fleet", DURATION, watch, subscribe)
     assert summary["strategy"] == "fleet"
     assert summary["score"] > 0
     assert summary["restarts"].get("world_model", 0) == 0
@@ -117,20 +131,8 @@ ORACLE_DURATION = 90.0  # the oracle's first deliveries come after upgrade trips
 async def test_oracle_mission_scores_and_never_double_claims(tmp_path: Path) -> None:
     """Two oracle robots for 90 s: both warn that they read ground truth, the score is positive,
     and no item id (true ids here) is claimed by both at once."""
-    port = free_port()
-    proc = start_mission(tmp_path, port, "oracle", ORACLE_DURATION)
     watch = Watch()
-    try:
-        async with Bus.open(ZenohSettings(connect=(f"tcp/127.0.0.1:{port}",), namespace="fleet")) as bus:
-            bus.latest(keys.ALL_FLEET_STATES, FleetState).on_update.append(watch.on_state)
-            output, _ = await asyncio.to_thread(proc.communicate, timeout=240 + ORACLE_DURATION)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGTERM)
-            proc.wait(30)
-    text = output.decode(errors="replace")
-    assert proc.returncode == 0, text[-3000:]
-    summary = json.loads((tmp_path / "summary.json").read_text())
+    summary = await run_watched(tmp_path, "oracle", ORACLE_DURATION, watch)
     assert summary["strategy"] == "oracle"
     assert summary["score"] > 0
     for robot in ("robot1", "robot2"):
