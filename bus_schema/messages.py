@@ -162,6 +162,14 @@ class ItemLogHistory(Message):
 # --- navigation (NavigateToPose over the bus) ---------------------------------------------
 
 
+class KeepOut(Message):
+    """A soft keep-out disc: plans go around it when a way around exists (Nav2's keepout filter)."""
+
+    x: Coord = Field(description="map-frame centre x [m]")
+    y: Coord = Field(description="map-frame centre y [m]")
+    radius: Finite = Field(gt=0.0, le=1.0, description="[m]")
+
+
 class NavGoal(Message):
     goal_id: str = Field(min_length=1, max_length=64)
     x: Coord = Field(description="map-frame goal x [m]")
@@ -171,6 +179,10 @@ class NavGoal(Message):
     yaw_tolerance: Finite = Field(0.25, gt=0.0, le=7.0, description="heading tolerance [rad]")
     time_limit: Finite | None = Field(None, gt=0.0, le=3600.0, description="abort after this long [s]; null = none")
     behaviour: str = Field("", max_length=64, description="free-form tag, e.g. ITEM, HOME, SEARCH")
+    keep_out: list[KeepOut] = Field(
+        default_factory=list, max_length=64,
+        description="discs the plan avoids when it can, e.g. items a holding robot must not drive over",
+    )  # fmt: skip
 
 
 class NavGoalResponse(Message):

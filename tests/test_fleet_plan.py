@@ -1,5 +1,5 @@
 """Unit tests of the fleet strategy's planning: allocation by value per round-trip time, upgrades
-through the swap rule, home lanes, exploration choice and detours (pure)."""
+through the swap rule, home lanes, exploration choice (pure)."""
 
 from __future__ import annotations
 
@@ -13,7 +13,6 @@ from services.controller.fleet_plan import (
     Explorer,
     ItemView,
     PlanParams,
-    detour_waypoint,
     home_lane,
     options_free,
     options_holding,
@@ -116,18 +115,3 @@ class TestExploration:
     def test_nothing_stale_means_no_goal(self, explorer: Explorer) -> None:
         """When every cell was just seen there is nothing to explore."""
         assert explorer.choose((0.0, 0.0, 0.0), np.zeros(len(explorer.cells_x))) is None
-
-
-class TestDetour:
-    def test_a_path_over_a_cheaper_item_gets_a_waypoint_beside_it(self) -> None:
-        """The waypoint sits off the path, clear of the hazard, on the side the path leans to."""
-        path = np.column_stack([np.linspace(-2.0, -3.3, 30), np.full(30, 0.05)])
-        wp = detour_waypoint(path, [(-2.6, 0.0)])
-        assert wp is not None
-        assert math.hypot(wp[0] + 2.6, wp[1]) >= 0.4
-        assert wp[1] > 0
-
-    def test_a_clear_path_needs_no_detour(self) -> None:
-        """Hazards away from the path change nothing."""
-        path = np.column_stack([np.linspace(-2.0, -3.3, 30), np.zeros(30)])
-        assert detour_waypoint(path, [(-2.6, 1.0)]) is None

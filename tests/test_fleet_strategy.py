@@ -1,5 +1,6 @@
 """Unit tests of the fleet strategy's state machine on a fake clock: claims before chasing,
-approach corrected by fresh detections, a missed pickup noticed and searched for."""
+approach corrected by fresh detections, a missed pickup noticed and searched for, and keep-outs
+around cheaper items while holding."""
 
 from __future__ import annotations
 
@@ -10,12 +11,14 @@ import pytest
 from pydantic import BaseModel
 from test_fleet_world_model import detect
 
+from bus_schema import keys
 from bus_schema.messages import (
     Colour,
     FleetState,
     ItemHolder,
     ItemHolders,
     ItemList,
+    NavPlan,
     NavState,
     RobotPose,
     WorldItem,
@@ -44,6 +47,7 @@ class Harness:
         self.seen: list[tuple[float, float, Colour]] = []  # true items the camera reports
         self.state: FleetState | None = None  # newest FleetState robot1 published
         self.last: list[Action] = []
+        self.plan: NavPlan | None = None  # this robot's plan, as the planner would publish it
 
     def world(self, item_id: int, colour: Colour, x: float, y: float, claimed_by: str | None = None) -> None:
         value = {Colour.RED: 5, Colour.GREEN: 10, Colour.BLUE: 15}[colour]
@@ -72,6 +76,8 @@ class Harness:
                 ItemHolder(robot_id="robot1", holding_item=self.holding,
                            item_colour=Colour.BLUE if self.holding else None, item_value=15 if self.holding else 0)])},
         }  # fmt: skip
+        if self.plan is not None:
+            extras["plans"] = {keys.nav_plan("robot1"): self.plan}
         frame = ItemList(stamp=self.now, items=detect(self.pose, self.seen)) if self.seen else None
         snap = Snapshot(self.now, RobotPose(stamp=self.now, x=x, y=y, yaw=yaw), frame, self.holding, None, events, extras)
         self.last = self.fleet.step(snap)
@@ -146,3 +152,26 @@ class TestMissedPickup:
             assert goals(acts)[-1].goal.behaviour == "SEARCH"
         assert h.fleet.state in {State.EXPLORE.value, State.DECIDE.value}
         assert h.fleet.excluded.get(7, 0.0) > h.now
+
+
+class TestKeepOut:
+    def test_a_holding_robot_keeps_out_of_cheaper_items_and_of_newly_seen_ones(self, explorer: Explorer) -> None:
+        """Holding BLUE, the home goal keeps out of the known RED and GREEN (the arena would swap
+        them in) but not of another BLUE; a RED that shows up next to the plan later re-sends the
+        goal with it added."""
+        h = Harness(explorer)
+        h.holding = True
+        h.world(1, Colour.RED, -2.5, 0.0)
+        h.world(2, Colour.GREEN, -2.0, 0.6)
+        h.world(3, Colour.BLUE, -2.2, -0.6)
+        acts = h.run(5)
+        assert h.fleet.state == State.HOME.value
+        (home,) = goals(acts)
+        assert sorted((k.x, k.y) for k in home.goal.keep_out) == [(-2.5, 0.0), (-2.0, 0.6)]
+        assert all(k.radius >= 0.2 for k in home.goal.keep_out)
+        h.plan = NavPlan(stamp=h.now, goal_id=home.goal.goal_id, points=[(-1.5 - 0.1 * k, 0.3) for k in range(18)])
+        assert not goals(h.run(150))  # the plan passes nothing new
+        h.world(4, Colour.RED, -2.9, 0.35)
+        (again,) = goals(h.run(150))
+        assert (again.goal.x, again.goal.y) == (home.goal.x, home.goal.y)
+        assert (-2.9, 0.35) in [(k.x, k.y) for k in again.goal.keep_out]

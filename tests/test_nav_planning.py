@@ -153,6 +153,30 @@ class TestPlanner:
         assert detour.ok and not planner.blocked(detour.points)
         assert detour.length > direct.length + 0.3
 
+    def test_a_keep_out_disc_on_the_route_is_passed_around(self) -> None:
+        """A plan straight over a keep-out disc goes around it, the detour is short, and the
+        disc neither blocks the path nor changes the clearance that collision checks use."""
+        cm = Costmap(world.occupancy_grid())
+        planner = Planner(cm)
+        clearance = cm.clearance.copy()
+        cm.set_keep_out([(-2.0, 0.0, 0.24)])
+        plan = planner.plan((-3.0, 0.0), (-1.0, 0.0), 0.1)
+        assert plan.ok and not planner.blocked(plan.points)
+        assert float(np.min(np.hypot(plan.points[:, 0] + 2.0, plan.points[:, 1]))) >= 0.24
+        assert plan.length < 2.0 + 0.6
+        assert np.array_equal(cm.clearance, clearance)
+        cm.set_keep_out([])
+        straight = planner.plan((-3.0, 0.0), (-1.0, 0.0), 0.1)
+        assert float(np.min(np.hypot(straight.points[:, 0] + 2.0, straight.points[:, 1]))) < 0.05
+
+    def test_a_goal_behind_a_ring_of_keep_outs_is_still_reached(self) -> None:
+        """Keep-outs are soft: when the goal can only be reached through one, the plan crosses it."""
+        cm = Costmap(world.occupancy_grid())
+        ring = [(0.5 * math.cos(a), 0.5 * math.sin(a), 0.24) for a in np.linspace(0, 2 * math.pi, 12, endpoint=False)]
+        cm.set_keep_out(ring)
+        plan = Planner(cm).plan((-3.0, 0.0), (0.0, 0.0), 0.05)
+        assert plan.ok and np.allclose(plan.points[-1], (0.0, 0.0))
+
     def test_plan_cost_is_infinite_through_lethal_cells(self, planner: Planner) -> None:
         """The weighted length of a segment through the cube is infinite."""
         assert planner.path_cost(np.array([[0.0, -1.0], [2.0, -1.0]])) == math.inf

@@ -27,10 +27,12 @@ from pydantic import BaseModel
 
 from bus_schema import keys, world
 from bus_schema.messages import (
+    ITEM_VALUES,
     Colour,
     FleetState,
     ItemHolders,
     ItemList,
+    KeepOut,
     NavGoal,
     NavPlan,
     NavState,
@@ -44,7 +46,7 @@ from services.controller.fleet_plan import (
     ItemView,
     Option,
     PlanParams,
-    detour_waypoint,
+    colour_focus,
     home_lane,
     options_free,
     options_holding,
@@ -87,8 +89,14 @@ class FleetParams:
     exclude_time: a failed item is left alone this long [s]; replan_period: re-evaluate options
     while approaching or exploring [s]; switch_gain: a new option must beat the current one by
     this factor; state_period: FleetState heartbeat [s]; leg_timeout_*: a leg is abandoned after
-    its expected time times the factor plus the slack [s]; max_detours per leg; gate: own-detection
-    match radius around the target estimate [m]."""
+    its expected time times the factor plus the slack [s]; gate: own-detection match radius around
+    the target estimate [m]; keep_out_radius: around each item a holding robot must not drive over
+    (the pickup radius plus the path-following error) [m]; keep_out_period: how often the
+    keep-outs of a running goal are checked against the map [s]; prospect_*: while no item of the
+    dearest colour is known, one robot picks up a cheap item and explores that colour's zone with
+    it (so that the first dear item found is swapped for at once), when at least
+    prospect_min_remaining [s] are left, for at most prospect_limit [s], until less than
+    prospect_done of the zone is stale."""
 
     map_stale: float = 1.5
     claim_timeout: float = 1.0
@@ -103,7 +111,11 @@ class FleetParams:
     state_period: float = 0.5
     leg_timeout_factor: float = 2.5
     leg_timeout_slack: float = 15.0
-    max_detours: int = 4
+    keep_out_radius: float = 0.24
+    keep_out_period: float = 1.0
+    prospect_min_remaining: float = 120.0
+    prospect_limit: float = 90.0
+    prospect_done: float = 0.2
     gate: float = 0.35
     plan: PlanParams = field(default_factory=PlanParams)
 
@@ -125,14 +137,18 @@ class _Target:
 @dataclass
 class _Goal:
     goal: NavGoal
-    kind: str  # ITEM, HOME, EXPLORE, DETOUR, SEARCH
+    kind: str  # ITEM, HOME, EXPLORE, SEARCH
     sent_at: float
     accepted: bool = False
     expected: float = 30.0  # [s]
 
 
+TOP = max(ITEM_VALUES, key=lambda c: ITEM_VALUES[c])  # the dearest colour
+
+
 class FleetStrategy(Strategy):
     name = "fleet"
+    prospect: ClassVar[bool] = True  # look for the dearest colour while carrying a cheap item
     extra_inputs: ClassVar[dict[str, tuple[str, type[BaseModel]]]] = {
         "world": (keys.WORLD_ITEMS, WorldItems),
         "coverage": (keys.WORLD_COVERAGE, WorldCoverage),
@@ -164,13 +180,12 @@ class FleetStrategy(Strategy):
         self.claim_since = 0.0
         self.arrived_at: float | None = None
         self.search_left = 0
-        self.detours = 0
-        self.final_goal: tuple[str, float, float, float | None, float] | None = None  # kind, x, y, yaw, tolerance
+        self.last_keep_out_check = -math.inf
+        self.prospect_since: float | None = None  # prospecting for the dearest colour since [s]
         self.last_frame = -math.inf
         self.last_replan = -math.inf
         self.last_state_pub = -math.inf
         self.published: tuple[object, ...] = ()
-        self.checked_plan: str | None = None
         self.lane_y: float | None = None
         self.map_stamp = -math.inf
         self.world_items: list[ItemView] = []
@@ -200,10 +215,10 @@ class FleetStrategy(Strategy):
         x, y = min(max(x, x0 + 0.1), x1 - 0.1), min(max(y, y0 + 0.1), y1 - 0.1)
         goal = NavGoal(
             goal_id=self.ctx.new_goal_id(kind), x=x, y=y, yaw=yaw, xy_tolerance=tolerance, yaw_tolerance=0.3,
-            behaviour=kind,
+            behaviour=kind, keep_out=self._keep_out(),
         )  # fmt: skip
         self.goal = _Goal(goal, kind, snap.now, expected=expected)
-        self.checked_plan = None
+        self.last_keep_out_check = snap.now
         actions.append(SendGoal(goal))
 
     def _cancel(self, actions: list[Action]) -> None:
@@ -310,7 +325,7 @@ class FleetStrategy(Strategy):
                     self._explore(snap, actions)
                 case State.PARKED | State.WAIT:
                     pass
-            self._check_detour(snap, actions)
+            self._check_keep_out(snap, actions)
         self._publish_state(snap, actions)
         return actions
 
@@ -349,6 +364,7 @@ class FleetStrategy(Strategy):
             self.local.on_delivery(self.ctx.robot, snap.now, before)
             actions.append(Log(f"delivered {before.value}"))
             self.held_cluster = None
+            self.prospect_since = None
             self._replan(snap, actions, f"delivered {before.value}")
 
     def _cluster_of(self, item_id: int) -> tuple[float, float] | None:
@@ -383,9 +399,6 @@ class FleetStrategy(Strategy):
 
     def _on_goal_end(self, snap: Snapshot, g: _Goal, state: NavState, actions: list[Action]) -> None:
         ok = state is NavState.SUCCEEDED
-        if g.kind == "DETOUR":
-            self._resume_final(snap, actions)
-            return
         if self._state is State.APPROACH and g.kind == "ITEM":
             if ok:
                 self.arrived_at = snap.now
@@ -408,8 +421,6 @@ class FleetStrategy(Strategy):
         self.want, self.claimed = [], []
         self.search_left = 0
         self.arrived_at = None
-        self.final_goal = None
-        self.detours = 0
         self._go(State.DECIDE, why, actions)
 
     def _remaining(self, now: float) -> float:
@@ -426,7 +437,7 @@ class FleetStrategy(Strategy):
             if opts:
                 self.rate = max(0.05, opts[0].score)
             return opts[0] if opts and opts[0].score >= p.min_rate else None
-        value = {Colour.RED: 5, Colour.GREEN: 10, Colour.BLUE: 15}[self.holding]
+        value = ITEM_VALUES[self.holding]
         opts = options_holding(
             (pose.x, pose.y), value, self.holding, self.held_cluster, items, remaining=remaining, rate=self.rate, p=p
         )
@@ -441,7 +452,18 @@ class FleetStrategy(Strategy):
             return
         self.decisions += 1
         self.last_replan = snap.now
-        best = self._best(snap)
+        if self.holding is not None and self._prospecting(snap.now):
+            self._start_explore(snap, actions, f"holding {self.holding.value}: looking for {TOP.value}")
+            return
+        if self.holding is None:
+            self.prospect_since = None
+        best: Option | None = None
+        if self.holding is None and self._may_prospect(snap):
+            best = self._prospect_pickup(snap)
+            if best is not None:
+                self.prospect_since = snap.now
+        if best is None:
+            best = self._best(snap)
         if best is None:
             if self.holding is not None:
                 self._start_home(snap, actions, "holding; no better option")
@@ -501,7 +523,6 @@ class FleetStrategy(Strategy):
         self.target = _Target(item.item_id, item.colour, item.x, item.y, np.eye(2) * s * s, purpose, item.predicted)
         self.search_left = self.params.search_tries
         self.arrived_at = None
-        self.detours = 0
         self._go(State.APPROACH, f"{purpose} {item.colour.value} #{item.item_id}: {why}", actions)
         self._send_item_goal(snap, actions)
 
@@ -603,9 +624,7 @@ class FleetStrategy(Strategy):
         if self._refine(snap, frame):
             g = self.goal
             far = g is None or math.hypot(g.goal.x - t.x, g.goal.y - t.y) > self.params.resend_distance
-            if (was_predicted and not t.predicted) or (
-                far and (g is None or snap.now - g.sent_at >= self.params.resend_period) and self.final_goal is None
-            ):
+            if (was_predicted and not t.predicted) or (far and (g is None or snap.now - g.sent_at >= self.params.resend_period)):
                 self._send_item_goal(snap, actions)
                 self.arrived_at = None
         if self.arrived_at is not None and snap.now - self.arrived_at >= self.params.arrive_grace:
@@ -679,7 +698,6 @@ class FleetStrategy(Strategy):
             if r != self.ctx.robot and s.task == "HOME" and s.goal_y is not None and snap.now - s.stamp < 3.0
         ]  # fmt: skip
         self.lane_y = home_lane(pose.y, others)
-        self.detours = 0
         self._go(State.HOME, why, actions)
         expected = self.params.plan.start_cost + max(0.0, pose.x - HOME_GOAL_X) / self.params.plan.speed
         self._send(snap, "HOME", HOME_GOAL_X, self.lane_y, actions, tolerance=0.1, expected=expected)
@@ -688,7 +706,7 @@ class FleetStrategy(Strategy):
         if self.holding is None:
             self._go(State.DECIDE, "nothing to deliver", actions)
             return
-        if self.goal is None and self.final_goal is None:
+        if self.goal is None:
             self._send(snap, "HOME", HOME_GOAL_X - 0.1, self.lane_y or 0.0, actions, tolerance=0.1, expected=10.0)
 
     # --- exploring -----------------------------------------------------------------------------
@@ -705,7 +723,8 @@ class FleetStrategy(Strategy):
             if r != self.ctx.robot and s.task == "EXPLORE" and s.goal_x is not None and s.goal_y is not None
             and snap.now - s.stamp < 3.0
         ]  # fmt: skip
-        vp = self.explorer.choose((pose.x, pose.y, pose.yaw), ages, others, self.params.plan)
+        focus = colour_focus(self.cells[0], TOP) if self.holding is not None else None
+        vp = self.explorer.choose((pose.x, pose.y, pose.yaw), ages, others, self.params.plan, focus=focus)
         if vp is None:
             vp_x, vp_y, yaw = -1.0, 0.0, 0.0
         else:
@@ -720,50 +739,101 @@ class FleetStrategy(Strategy):
         if snap.now - self.last_replan < self.params.replan_period:
             return
         self.last_replan = snap.now
+        if self.holding is not None:
+            if not self._prospecting(snap.now):
+                self._cancel(actions)
+                self._go(State.DECIDE, f"done looking for {TOP.value}", actions)
+                self._decide(snap, actions)
+            return
         best = self._best(snap)
         if best is not None:
             self._cancel(actions)
             self._go(State.DECIDE, "an item worth fetching is known", actions)
             self._decide(snap, actions)
 
-    # --- detours around cheaper items while holding ---------------------------------------------------
+    # --- prospecting for the dearest colour ----------------------------------------------------
+
+    def _top_known(self) -> bool:
+        return any(i.colour is TOP for i in self.world_items) or any(t.colour is TOP for t in self.local.snapshot())
+
+    def _may_prospect(self, snap: Snapshot) -> bool:
+        """Nothing of the dearest colour known, time enough left, and no other robot at it nor a
+        free robot with a lower number (one prospector at a time: robot1 at the start)."""
+        if not self.prospect or self._top_known() or self._remaining(snap.now) < self.params.prospect_min_remaining:
+            return False
+        fresh = [s for r, s in self.peers.items() if r != self.ctx.robot and snap.now - s.stamp < 3.0]
+        if any(s.task == "PROSPECT" for s in fresh):
+            return False
+        mine = int(self.ctx.robot.removeprefix("robot"))
+        return not any(s.holding is None and int(s.robot_id.removeprefix("robot")) < mine for s in fresh)
+
+    def _prospect_pickup(self, snap: Snapshot) -> Option | None:
+        """The best-rate pickup of a cheaper item, to carry while looking for the dearest colour."""
+        pose = snap.pose
+        assert pose is not None
+        items = [i for i in self._items(snap.now) if i.colour is not TOP and not i.predicted]
+        opts = options_free((pose.x, pose.y), items, self._remaining(snap.now), self.params.plan, upgrades=False)
+        if not opts:
+            return None
+        o = opts[0]
+        return Option("PROSPECT", o.ids, o.reward, o.duration, o.score)
+
+    def _prospecting(self, now: float) -> bool:
+        """Still carrying a cheap item around to swap for the dearest colour once one is seen."""
+        since = self.prospect_since
+        if since is None or self.holding is None or self.holding is TOP or self._top_known():
+            return False
+        if now - since > self.params.prospect_limit or self._remaining(now) < self.params.prospect_min_remaining / 2:
+            return False
+        if self.coverage is not None and self.coverage.width * self.coverage.height == len(self.cells[0]):
+            ages = np.asarray(self.coverage.age, dtype=np.float64)
+            zone = colour_focus(self.cells[0], TOP, outside=0.0) * (np.abs(self.cells[1]) <= 2.6)
+            stale = float(np.sum(zone * (ages > 60.0)) / max(1.0, float(np.sum(zone))))
+            if stale < self.params.prospect_done:
+                return False
+        return True
+
+    # --- keep-outs around cheaper items while holding ------------------------------------------
 
     def _hazards(self) -> list[tuple[float, float]]:
+        """Items a holding robot must not drive over: any of another colour (the arena would swap)
+        that is cheaper than the held one, except the target."""
         if self.holding is None:
             return []
-        value = {Colour.RED: 5, Colour.GREEN: 10, Colour.BLUE: 15}[self.holding]
+        value = ITEM_VALUES[self.holding]
         skip = self.target.item_id if self.target is not None else -1
         return [(i.x, i.y) for i in self.world_items if i.colour != self.holding and i.value < value
                 and i.item_id != skip and not i.predicted]  # fmt: skip
 
-    def _check_detour(self, snap: Snapshot, actions: list[Action]) -> None:
-        g, plan, pose = self.goal, self.plan_msg, snap.pose
-        if g is None or plan is None or pose is None or plan.goal_id != g.goal.goal_id or self.checked_plan == plan.goal_id:
-            return
-        self.checked_plan = plan.goal_id
-        if g.kind == "DETOUR" or self.detours >= self.params.max_detours:
-            return
+    def _keep_out(self) -> list[KeepOut]:
+        r = self.params.keep_out_radius
         hazards = self._hazards()
-        if not hazards or len(plan.points) < 2:
+        if len(hazards) > 64:
+            x, y, _ = self.history.latest() or (0.0, 0.0, 0.0)
+            hazards = sorted(hazards, key=lambda h: math.hypot(h[0] - x, h[1] - y))[:64]
+        return [KeepOut(x=hx, y=hy, radius=r) for hx, hy in hazards]
+
+    def _check_keep_out(self, snap: Snapshot, actions: list[Action]) -> None:
+        """Re-send the running goal when the map shows a hazard near its plan that its keep-outs
+        miss (an item seen only after the goal was sent)."""
+        g, plan = self.goal, self.plan_msg
+        if g is None or self.holding is None or snap.now - self.last_keep_out_check < self.params.keep_out_period:
+            return
+        self.last_keep_out_check = snap.now
+        if plan is None or plan.goal_id != g.goal.goal_id or len(plan.points) < 2:
             return
         path = np.asarray(plan.points, dtype=np.float64)
-        wp = detour_waypoint(path, hazards)
-        if wp is None:
-            return
-        self.detours += 1
-        self.final_goal = (g.kind, g.goal.x, g.goal.y, g.goal.yaw, g.goal.xy_tolerance)
-        actions.append(Log(f"holding {self.holding.value if self.holding else ''}: detour via ({wp[0]:.2f}, {wp[1]:.2f})"))
-        self._send(snap, "DETOUR", wp[0], wp[1], actions, tolerance=0.15, expected=10.0)
-
-    def _resume_final(self, snap: Snapshot, actions: list[Action]) -> None:
-        final, self.final_goal = self.final_goal, None
-        if final is None:
-            return
-        kind, x, y, yaw, tol = final
-        if self._state is State.APPROACH and self.target is not None:
-            self._send_item_goal(snap, actions)
-            return
-        self._send(snap, kind, x, y, actions, yaw=yaw, tolerance=tol, expected=20.0)
+        known = [(k.x, k.y) for k in g.goal.keep_out]
+        for hx, hy in self._hazards():
+            if any(math.hypot(hx - kx, hy - ky) < 0.08 for kx, ky in known):
+                continue
+            if float(np.min(np.hypot(path[:, 0] - hx, path[:, 1] - hy))) < self.params.keep_out_radius + 0.1:
+                actions.append(Log(f"holding {self.holding.value}: keeping out of a newly seen item at ({hx:.2f}, {hy:.2f})"))
+                old = g.goal
+                self._send(snap, g.kind, old.x, old.y, actions, yaw=old.yaw, tolerance=old.xy_tolerance, expected=g.expected)
+                if self.goal is not None:
+                    self.goal.sent_at = g.sent_at
+                return
 
     # --- publishing ----------------------------------------------------------------------------
 
@@ -775,6 +845,8 @@ class FleetStrategy(Strategy):
             State.APPROACH: (self.target.purpose.upper() if self.target else "APPROACH"),
             State.HOME: "HOME", State.EXPLORE: "EXPLORE", State.SEARCH: "SEARCH", State.CLAIM: "CLAIM",
         }.get(self._state, self._state.value)  # fmt: skip
+        if self.prospect_since is not None and (self.holding is None or self._prospecting(snap.now)):
+            task = "PROSPECT"
         g = self.goal.goal if self.goal is not None else None
         gx, gy = (g.x, g.y) if g is not None else (None, None)
         if self._state is State.HOME and self.lane_y is not None:

@@ -192,6 +192,18 @@ def home_lane(y: float, others: Sequence[float]) -> float:
 # --- exploration -------------------------------------------------------------------------------
 
 ITEM_ZONE = 2.6  # cluster centres |x|, |y| <= 2 plus the 0.5 m cluster radius, plus a margin [m]
+# Where each colour's clusters can lie (DESIGN section 2: centre x in the colour's integer range,
+# items within 0.5 m of the centre), x range [m].
+COLOUR_ZONE_X: dict[Colour, tuple[float, float]] = {
+    Colour.RED: (-2.5, -0.5), Colour.GREEN: (-1.5, 1.5), Colour.BLUE: (0.5, 2.5),
+}  # fmt: skip
+
+
+def colour_focus(cells_x: F64, colour: Colour, outside: float = 0.05) -> F64:
+    """Exploration weight per coverage cell when looking for `colour`: 1 where its clusters can
+    lie, `outside` elsewhere."""
+    lo, hi = COLOUR_ZONE_X[colour]
+    return np.where((cells_x >= lo - 0.1) & (cells_x <= hi + 0.1), 1.0, outside)
 
 
 @dataclass(frozen=True)
@@ -246,11 +258,16 @@ class Explorer:
         ages: F64,
         others: Sequence[tuple[float, float]] = (),
         p: PlanParams | None = None,
+        *,
         horizon: float = 90.0,
+        focus: F64 | None = None,
     ) -> Viewpoint | None:
-        """The viewpoint with the most stale item-bearing cells in view per expected time."""
+        """The viewpoint with the most stale item-bearing cells in view per expected time;
+        `focus` weighs the cells further (e.g. `colour_focus`)."""
         p = p or PlanParams()
         weight = self.prior * np.minimum(ages, horizon) / horizon
+        if focus is not None:
+            weight = weight * focus
         gain = self.visible @ weight
         d = np.hypot(self._xy[:, 0] - pose[0], self._xy[:, 1] - pose[1])
         turn = np.abs(np.remainder(self._yaw - pose[2] + math.pi, 2 * math.pi) - math.pi)
@@ -262,34 +279,3 @@ class Explorer:
         if not np.any(score > 0):
             return None
         return self.viewpoints[int(np.argmax(score))]
-
-
-def detour_waypoint(
-    path: F64, hazards: Sequence[tuple[float, float]], start: int = 0, clearance: float = 0.22, offset: float = 0.42
-) -> tuple[float, float] | None:
-    """A waypoint that keeps a path from passing within `clearance` [m] of a hazard (an item a
-    holding robot must not drive over): beside the first hazard on the path, `offset` [m] off it
-    on the side the path already leans to, clear of walls and other hazards; None when the path
-    is clear or no side is free."""
-    if len(path) < 2 or not hazards:
-        return None
-    pts = path[start:]
-    for hx, hy in hazards:
-        d = np.hypot(pts[:, 0] - hx, pts[:, 1] - hy)
-        i = int(np.argmin(d))
-        if d[i] >= clearance:
-            continue
-        j0, j1 = max(i - 3, 0), min(i + 3, len(pts) - 1)
-        tx, ty = pts[j1] - pts[j0]
-        norm = math.hypot(tx, ty) or 1.0
-        nx, ny = -ty / norm, tx / norm
-        side = 1.0 if (pts[i, 0] - hx) * nx + (pts[i, 1] - hy) * ny >= 0 else -1.0
-        for s in (side, -side):
-            wx, wy = hx + s * offset * nx, hy + s * offset * ny
-            if world.distance_to_static(wx, wy) < 0.3:
-                continue
-            if any(math.hypot(wx - ox, wy - oy) < clearance + 0.05 for ox, oy in hazards):
-                continue
-            return wx, wy
-        return None
-    return None

@@ -7,7 +7,7 @@ score as a fraction of what robots with perfect knowledge achieve on the same se
 product strategy, and the controller logs a WARNING when it is loaded.
 
 What it is: `FleetStrategy` (options by value per round-trip time, upgrades through the swap rule
-with their cluster bonus, detours around cheaper items while holding, per-robot home lanes) fed
+with their cluster bonus, keep-outs around cheaper items while holding, per-robot home lanes) fed
 by ground truth instead of the shared world model and its own camera:
 
 - the item map is the truth: every free item, exact position, exact respawn cluster centre, never
@@ -127,7 +127,7 @@ class OracleStrategy(FleetStrategy):
     """The fleet strategy on ground truth (benchmarks only; see the module docstring)."""
 
     name = "oracle"
-    # The fleet's inputs with the truth in place of the world model's map and coverage.
+    prospect: ClassVar[bool] = False  # nothing is hidden from it
     # The fleet's inputs, with the truth in place of the world model's map and coverage.
     extra_inputs: ClassVar[dict[str, tuple[str, type[BaseModel]]]] = {
         name: spec for name, spec in FleetStrategy.extra_inputs.items() if name not in ("world", "coverage")

@@ -1,5 +1,5 @@
 """A Nav2-style 2-D costmap: static layer from the map, obstacle layer from the lidar with
-ray-traced clearing, and exponential inflation.
+ray-traced clearing, exponential inflation, and soft keep-out discs (Nav2's keepout filter).
 
 Costs follow Nav2's convention: 254 lethal, 253 inscribed (the robot's centre there would put
 its planning circle into an obstacle), 252 * exp(-k * (d - r)) decaying out to the inflation
@@ -11,6 +11,7 @@ a cell), so it is comparable with true geometric clearance within about a quarte
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,6 +23,7 @@ from bus_schema.world import FREE, OccupancyGrid
 LETHAL = 254
 INSCRIBED = 253
 MAX_NON_LETHAL = 252
+KEEP_OUT = MAX_NON_LETHAL  # cost of a free cell inside a keep-out disc
 
 F64 = npt.NDArray[np.float64]
 B = npt.NDArray[np.bool_]
@@ -61,6 +63,8 @@ class Costmap:
         self.lethal: B = self.static_lethal
         self.clearance: F64 = self._static_clearance
         self.cost: npt.NDArray[np.uint8] = np.zeros(self.static_lethal.shape, dtype=np.uint8)
+        self.keep_out: tuple[tuple[float, float, float], ...] = ()
+        self._keep_out_mask: B = np.zeros_like(self.static_lethal)
         self._recompute()
 
     # --- coordinates -------------------------------------------------------------------------
@@ -145,6 +149,28 @@ class Costmap:
             self.obstacles = cleared
             self._recompute()
 
+    def set_keep_out(self, discs: Sequence[tuple[float, float, float]]) -> None:
+        """Soft keep-out discs (x, y, radius [m]): free cells inside cost KEEP_OUT, so plans go
+        around them when they can; collision checks (clearance) are not affected."""
+        discs = tuple((float(x), float(y), float(r)) for x, y, r in discs)
+        if discs == self.keep_out:
+            return
+        self.keep_out = discs
+        mask = np.zeros_like(self.static_lethal)
+        for x, y, r in discs:
+            r0, c0 = self.cell_of(x - r, y - r)
+            r1, c1 = self.cell_of(x + r, y + r)
+            r0, c0 = max(r0, 0), max(c0, 0)
+            r1, c1 = min(r1, self.height - 1), min(c1, self.width - 1)
+            if r0 > r1 or c0 > c1:
+                continue
+            rows, cols = np.mgrid[r0 : r1 + 1, c0 : c1 + 1]
+            cx = self.origin[0] + (cols + 0.5) * self.resolution
+            cy = self.origin[1] + (rows + 0.5) * self.resolution
+            mask[rows, cols] |= np.hypot(cx - x, cy - y) <= r
+        self._keep_out_mask = mask
+        self._recompute()
+
     def clear_obstacles(self) -> None:
         """Forget the obstacle layer (Nav2's clear-costmap recovery)."""
         if self.obstacles.any():
@@ -165,6 +191,7 @@ class Costmap:
         decay = MAX_NON_LETHAL * np.exp(-p.cost_scaling_factor * np.maximum(d - p.inscribed_radius, 0.0))
         cost = np.where(d <= p.inflation_radius, decay, 0.0)
         cost = np.where(d < p.inscribed_radius, INSCRIBED, cost)
+        cost = np.where(self._keep_out_mask & (cost < KEEP_OUT), KEEP_OUT, cost)
         cost = np.where(self.lethal, LETHAL, cost)
         self.cost = cost.astype(np.uint8)
         self.version += 1

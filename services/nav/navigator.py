@@ -63,6 +63,7 @@ class GoalSpec:
     xy_tolerance: float = 0.25  # [m]
     yaw_tolerance: float = 0.25  # [rad]
     time_limit: float | None = None  # [s]
+    keep_out: tuple[tuple[float, float, float], ...] = ()  # soft keep-out discs (x, y, radius) [m]
 
 
 @dataclass(frozen=True)
@@ -167,6 +168,7 @@ class Navigator:
             events.append(StatusEvent(old, NavState.CANCELED, NavReason.PREEMPTED, f"preempted by {goal.goal_id}"))
         self.active = _Active(goal=goal, started=now, checkpoint_time=now)
         self.follower.set_path(np.zeros((0, 2)))
+        self._set_keep_out(goal.keep_out)
         events.append(StatusEvent(goal.goal_id, NavState.ACTIVE))
         return True, "", events
 
@@ -180,7 +182,12 @@ class Navigator:
         self._clear()
         return True, "", [event]
 
+    def _set_keep_out(self, discs: tuple[tuple[float, float, float], ...]) -> None:
+        self.costmap.set_keep_out(discs)
+        self.static_planner.costmap.set_keep_out(discs)
+
     def _clear(self) -> None:
+        self._set_keep_out(())
         self.active = None
         self.follower.set_path(np.zeros((0, 2)))
         self.last_command = Command(0.0, 0.0)

@@ -126,7 +126,10 @@ class NavPlannerService:
         self._estop = env.msg.engaged
 
     def on_goal(self, goal: NavGoal) -> NavGoalResponse:
-        spec = GoalSpec(goal.goal_id, goal.x, goal.y, goal.yaw, goal.xy_tolerance, goal.yaw_tolerance, goal.time_limit)
+        spec = GoalSpec(
+            goal.goal_id, goal.x, goal.y, goal.yaw, goal.xy_tolerance, goal.yaw_tolerance, goal.time_limit,
+            tuple((k.x, k.y, k.radius) for k in goal.keep_out),
+        )  # fmt: skip
         accepted, reason, events = self.nav.accept(spec, self.clock.now)
         self._publish_statuses(events)
         if accepted:
