@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from bus_schema import world
 from bus_schema.messages import Colour
 from services.controller.fleet_plan import (
     Explorer,
@@ -16,6 +17,7 @@ from services.controller.fleet_plan import (
     home_lane,
     options_free,
     options_holding,
+    predicted_viewpoint,
     round_trip,
     upgrade_bonus,
 )
@@ -115,3 +117,21 @@ class TestExploration:
     def test_nothing_stale_means_no_goal(self, explorer: Explorer) -> None:
         """When every cell was just seen there is nothing to explore."""
         assert explorer.choose((0.0, 0.0, 0.0), np.zeros(len(explorer.cells_x))) is None
+
+
+class TestPredictedViewpoint:
+    @pytest.mark.parametrize(
+        ("cx", "cy", "x", "y"), [(-2.0, 0.0, -3.25, 0.3), (-2.0, 2.0, -3.25, 2.5), (1.0, 0.0, 1.0, 0.0), (2.0, -2.0, -3.0, -2.0)]
+    )
+    def test_the_whole_cluster_is_in_view_from_clear_floor(self, cx: float, cy: float, x: float, y: float) -> None:
+        """From the viewpoint, facing the centre, the cluster's 0.5 m disc (plus an item's radius)
+        fits inside the camera's field of view, and the robot stands clear of walls and obstacles."""
+        vx, vy = predicted_viewpoint(cx, cy, x, y, 1.25)
+        assert math.hypot(vx - cx, vy - cy) == pytest.approx(1.25)
+        assert math.asin(0.575 / math.hypot(vx - cx, vy - cy)) < world.CAMERA_HFOV / 2 - 0.05
+        assert world.distance_to_static(vx, vy) >= 0.35
+
+    def test_it_is_on_the_side_the_robot_comes_from(self) -> None:
+        """Coming from home, the viewpoint lies between home and the cluster."""
+        vx, _ = predicted_viewpoint(-1.0, 0.0, -3.25, 0.0, 1.25)
+        assert vx == pytest.approx(-2.25)

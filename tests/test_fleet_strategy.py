@@ -139,17 +139,24 @@ class TestApproach:
 
 class TestMissedPickup:
     def test_arriving_without_the_item_searches_then_gives_up(self, explorer: Explorer) -> None:
-        """Goal reached, not holding: it backs off to look again, and after its tries leaves the item."""
+        """Goal reached, not holding: it sweeps the spot (a step on, then to either side), backs
+        off to look again, and after its tries leaves the item."""
         h = Harness(explorer)
         h.world(7, Colour.BLUE, 0.0, 0.0)
         acts = h.run(5)
         assert h.fleet.state == State.APPROACH.value
-        for _ in range(h.fleet.params.search_tries + 1):
+        searched: list[tuple[float, float]] = []
+        for _ in range(3 + h.fleet.params.search_tries + 1):
             goal = goals(acts)[-1].goal
             acts = h.run(60, GoalResponse(goal.goal_id, True), NavResult(goal.goal_id, NavState.SUCCEEDED))
             if h.fleet.state != State.SEARCH.value:
                 break
             assert goals(acts)[-1].goal.behaviour == "SEARCH"
+            searched.append((goals(acts)[-1].goal.x, goals(acts)[-1].goal.y))
+        step = h.fleet.params.sweep_step
+        assert searched[:3] == [pytest.approx((step, 0.0)), pytest.approx((0.0, step)), pytest.approx((0.0, -step))]
+        assert len(searched) == 3 + h.fleet.params.search_tries
+        assert all(math.hypot(x, y) > 0.3 for x, y in searched[3:])  # backed off to look
         assert h.fleet.state in {State.EXPLORE.value, State.DECIDE.value}
         assert h.fleet.excluded.get(7, 0.0) > h.now
 

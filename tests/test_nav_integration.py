@@ -19,6 +19,7 @@ from bus_schema.bus import Bus, Envelope, QueryError
 from bus_schema.messages import Clock as ClockMsg
 from bus_schema.messages import (
     EStop,
+    KeepOut,
     NavCancel,
     NavCancelResponse,
     NavFeedback,
@@ -200,6 +201,30 @@ class TestNavigateToPose:
         w = stack.watch[robot]
         assert w.collisions == 0 and w.min_clearance > 0.05
         assert w.compared > 100 and w.max_pos_error < 0.05
+
+    async def test_a_keep_out_disc_on_the_way_is_driven_around(self, stack_factory) -> None:  # type: ignore[no-untyped-def]
+        """A goal straight ahead with a keep-out disc on the straight line (an item a holding robot
+        must not drive over): the plan and the driven path stay out of it, and the goal succeeds."""
+        stack: Stack = stack_factory(1)
+        await stack.start()
+        robot, centre = "robot1", (-2.5, 0.0)
+        closest = [math.inf]
+
+        def record(env: Envelope[SimTruth]) -> None:
+            x, y, _ = stack.robot_truth(env.msg, robot)
+            closest[0] = min(closest[0], math.hypot(x - centre[0], y - centre[1]))
+
+        stack.truth.on_update.append(record)
+        goal = NavGoal(goal_id="past", x=-1.5, y=0.0, xy_tolerance=0.1, keep_out=[KeepOut(x=centre[0], y=centre[1], radius=0.24)])
+        assert (await stack.goal(robot, goal)).accepted
+        final = await stack.final(robot, "past")
+        assert final.state is NavState.SUCCEEDED, final
+        plans = []
+        while (env := stack.plans[robot].get_nowait()) is not None:
+            plans.append(env.msg)
+        assert plans and min(math.hypot(x - centre[0], y - centre[1]) for x, y in plans[0].points) >= 0.24
+        print(f"[nav-figures] keep-out: closest approach of the origin to the disc centre {closest[0]:.3f} m")
+        assert 0.15 < closest[0] < math.inf  # never within the arena's pickup / swap radius
 
     async def test_estop_holds_the_goal_and_cancel_stops_the_robot(self, stack_factory, bus: Bus) -> None:  # type: ignore[no-untyped-def]
         """E-stop freezes the robot with its goal still active; released it drives on; cancel stops it."""

@@ -50,6 +50,7 @@ from services.controller.fleet_plan import (
     home_lane,
     options_free,
     options_holding,
+    predicted_viewpoint,
 )
 from services.controller.strategy import (
     Action,
@@ -90,8 +91,11 @@ class FleetParams:
     while approaching or exploring [s]; switch_gain: a new option must beat the current one by
     this factor; state_period: FleetState heartbeat [s]; leg_timeout_*: a leg is abandoned after
     its expected time times the factor plus the slack [s]; gate: own-detection match radius around
-    the target estimate [m]; keep_out_radius: around each item a holding robot must not drive over
-    (the pickup radius plus the path-following error) [m]; keep_out_period: how often the
+    the target estimate [m]; view_distance: a predicted respawn is looked for from this far from
+    its cluster centre, where the whole cluster fits in the camera's view [m]; sweep_step: how
+    far from a missed item's estimate the sweep goes [m]; keep_out_radius:
+    around each item a holding robot must not drive over (the pickup radius plus the
+    path-following error) [m]; keep_out_period: how often the
     keep-outs of a running goal are checked against the map [s]; prospect_*: while no item of the
     dearest colour is known, one robot picks up a cheap item and explores that colour's zone with
     it (so that the first dear item found is swapped for at once), when at least
@@ -111,6 +115,8 @@ class FleetParams:
     state_period: float = 0.5
     leg_timeout_factor: float = 2.5
     leg_timeout_slack: float = 15.0
+    view_distance: float = 1.25
+    sweep_step: float = 0.14
     keep_out_radius: float = 0.24
     keep_out_period: float = 1.0
     prospect_min_remaining: float = 120.0
@@ -181,6 +187,7 @@ class FleetStrategy(Strategy):
         self.arrived_at: float | None = None
         self.search_left = 0
         self.last_keep_out_check = -math.inf
+        self.sweep: list[tuple[float, float]] | None = None  # points left to sweep after a miss [m]
         self.prospect_since: float | None = None  # prospecting for the dearest colour since [s]
         self.last_frame = -math.inf
         self.last_replan = -math.inf
@@ -420,6 +427,7 @@ class FleetStrategy(Strategy):
         self.target = None
         self.want, self.claimed = [], []
         self.search_left = 0
+        self.sweep = None
         self.arrived_at = None
         self._go(State.DECIDE, why, actions)
 
@@ -522,6 +530,7 @@ class FleetStrategy(Strategy):
         s = max(item.sigma, 0.05)
         self.target = _Target(item.item_id, item.colour, item.x, item.y, np.eye(2) * s * s, purpose, item.predicted)
         self.search_left = self.params.search_tries
+        self.sweep = None
         self.arrived_at = None
         self._go(State.APPROACH, f"{purpose} {item.colour.value} #{item.item_id}: {why}", actions)
         self._send_item_goal(snap, actions)
@@ -543,13 +552,8 @@ class FleetStrategy(Strategy):
         d = math.hypot(t.x - pose.x, t.y - pose.y)
         expected = self.params.plan.start_cost + d * self.params.plan.detour / self.params.plan.speed
         if t.predicted:
-            # Look at the cluster from a metre away, facing it: the respawn shows up in view.
-            ax, ay = t.x - pose.x, t.y - pose.y
-            n = math.hypot(ax, ay) or 1.0
-            vx, vy = t.x - 0.9 * ax / n, t.y - 0.9 * ay / n
-            if d < 1.0:
-                vx, vy = pose.x, pose.y
-            self._send(snap, "ITEM", vx, vy, actions, yaw=math.atan2(ay, ax), tolerance=0.2, expected=expected)
+            vx, vy = predicted_viewpoint(t.x, t.y, pose.x, pose.y, self.params.view_distance)
+            self._send(snap, "ITEM", vx, vy, actions, yaw=math.atan2(t.y - vy, t.x - vx), tolerance=0.2, expected=expected)
             return
         self._send(snap, "ITEM", t.x, t.y, actions, tolerance=self.params.item_tolerance, expected=expected)
 
@@ -627,7 +631,8 @@ class FleetStrategy(Strategy):
             if (was_predicted and not t.predicted) or (far and (g is None or snap.now - g.sent_at >= self.params.resend_period)):
                 self._send_item_goal(snap, actions)
                 self.arrived_at = None
-        if self.arrived_at is not None and snap.now - self.arrived_at >= self.params.arrive_grace:
+        grace = self.params.arrive_grace * (2.0 if t.predicted else 1.0)  # a few frames of the whole cluster
+        if self.arrived_at is not None and snap.now - self.arrived_at >= grace:
             self.arrived_at = None
             if t.predicted:
                 self._fail_target(snap, actions, "predicted respawn not found")
@@ -657,10 +662,22 @@ class FleetStrategy(Strategy):
         self._replan(snap, actions, why)
 
     def _start_search(self, snap: Snapshot, actions: list[Action]) -> None:
-        """A missed pickup: back off and look at the spot again (the camera cannot see what is
-        under the robot); after `search_tries` looks, give the item up for a while."""
+        """A missed pickup: first sweep the spot (a step further on, then to either side: an
+        estimate from two blobs merged in the image lies short of and between the items), then
+        back off and look at it again (the camera cannot see what is under the robot); after
+        `search_tries` looks, give the item up for a while."""
         t, pose = self.target, snap.pose
         assert t is not None and pose is not None
+        if self.sweep is None:
+            a, r = pose.yaw, self.params.sweep_step
+            self.sweep = [(t.x + dx * r, t.y + dy * r) for dx, dy in (
+                (math.cos(a), math.sin(a)), (-math.sin(a), math.cos(a)), (math.sin(a), -math.cos(a)))]  # fmt: skip
+        if self.sweep:
+            sx, sy = self.sweep.pop(0)
+            self._go(State.SEARCH, f"missed #{t.item_id}: sweeping the spot", actions)
+            self.arrived_at = None
+            self._send(snap, "SEARCH", sx, sy, actions, tolerance=0.05, expected=4.0)
+            return
         if self.search_left <= 0:
             self._fail_target(snap, actions, f"item #{t.item_id} not found after searching")
             return
@@ -679,7 +696,7 @@ class FleetStrategy(Strategy):
             return
         before = t.own_seen
         self._refine(snap, frame)
-        if t.own_seen > before:
+        if t.own_seen > before and not self.sweep:
             self._go(State.APPROACH, f"found #{t.item_id} again", actions)
             self._send_item_goal(snap, actions)
             return

@@ -173,6 +173,22 @@ def options_holding(
     return out
 
 
+def predicted_viewpoint(cx: float, cy: float, x: float, y: float, distance: float) -> tuple[float, float]:
+    """Where to look for a predicted respawn in the cluster at (cx, cy) from, coming from (x, y):
+    `distance` [m] from the centre on the robot's side (the home side when the robot stands on
+    the centre), turned by up to 90 degrees either way until clear of walls and obstacles."""
+    ax, ay = x - cx, y - cy
+    n = math.hypot(ax, ay)
+    base = math.atan2(ay, ax) if n > 0.05 else math.pi
+    (x0, x1), (y0, y1) = world.INTERIOR_X, world.INTERIOR_Y
+    for k in (0, 1, -1, 2, -2, 3, -3):
+        a = base + k * math.pi / 6
+        vx, vy = cx + distance * math.cos(a), cy + distance * math.sin(a)
+        if x0 + 0.3 <= vx <= x1 - 0.3 and y0 + 0.3 <= vy <= y1 - 0.3 and world.distance_to_static(vx, vy) >= 0.35:
+            return vx, vy
+    return cx + distance * math.cos(base), cy + distance * math.sin(base)
+
+
 def home_lane(y: float, others: Sequence[float]) -> float:
     """This robot's home drop y [m]: its own y within the lanes, moved off the drop points of
     robots already heading home so that no two queue at one spot."""
