@@ -68,7 +68,8 @@ class FusionParams:
     before it is dropped; ghost_sigma: spread of a predicted respawn [m]; ghost_gate: how far from
     its cluster centre a detection confirms it [m]; process_noise: position variance growth [m^2/s]
     (keeps old estimates open to correction); merge_distance: same-colour tracks closer than this
-    are one item [m]; event_radius: how far from the robot an event's track may be [m]; sigma_floor:
+    are one item [m]; event_radius: how far from the robot an event's track may be [m];
+    prefer_bonus: head start of the robot's claimed track in matching an event [m]; sigma_floor:
     smallest published sigma [m]; claim_stale: a robot silent this long loses its grants [s];
     miss_range: farthest camera distance at which a missed detection counts [m]."""
 
@@ -81,6 +82,7 @@ class FusionParams:
     process_noise: float = 1e-5
     merge_distance: float = 0.12
     event_radius: float = 0.45
+    prefer_bonus: float = 0.1
     sigma_floor: float = 0.01
     claim_stale: float = 10.0
     miss_range: float = 2.6  # beyond this camera distance [m] a missing detection proves nothing (limit ~3.4 m)
@@ -388,14 +390,24 @@ class WorldModel:
     # --- events from item_holders ---------------------------------------------------------------
 
     def _nearest(self, colour: Colour, x: float, y: float, prefer: Iterable[int] = ()) -> Track | None:
+        """The track of `colour` an event at the robot's origin (x, y) was about: the item was
+        within the pickup radius of the origin, so the nearest track wins; a track the robot
+        claimed gets `prefer_bonus` [m] off its distance (it may have drifted), but never beats a
+        track that is clearly nearer (the robot drove over a neighbour of its target)."""
         radius = self.params.event_radius
-        preferred = [self.tracks[i] for i in prefer if i in self.tracks and self.tracks[i].colour == colour]
-        for t in preferred:
-            if math.hypot(t.x - x, t.y - y) <= radius + 0.2:
-                return t
-        candidates = [t for t in self.tracks.values() if t.colour == colour and math.hypot(t.x - x, t.y - y) <= radius]
-        candidates.sort(key=lambda t: (t.predicted, math.hypot(t.x - x, t.y - y)))
-        return candidates[0] if candidates else None
+        preferred = {i for i in prefer if i in self.tracks}
+        best: tuple[bool, float] | None = None
+        out: Track | None = None
+        for t in self.tracks.values():
+            if t.colour != colour:
+                continue
+            d = math.hypot(t.x - x, t.y - y)
+            if d > radius:
+                continue
+            key = (t.predicted, d - (self.params.prefer_bonus if t.track_id in preferred else 0.0))
+            if best is None or key < best:
+                best, out = key, t
+        return out
 
     def on_pickup(self, robot: str, stamp: float, x: float, y: float, colour: Colour) -> int | None:
         """`robot` at (x, y) picked up an item of `colour`; returns the removed track's id."""
