@@ -14,6 +14,7 @@ from services.controller.fleet_plan import (
     Explorer,
     ItemView,
     PlanParams,
+    drop_y,
     home_lane,
     options_free,
     options_holding,
@@ -135,3 +136,21 @@ class TestPredictedViewpoint:
         """Coming from home, the viewpoint lies between home and the cluster."""
         vx, _ = predicted_viewpoint(-1.0, 0.0, -3.25, 0.0, 1.25)
         assert vx == pytest.approx(-2.25)
+
+
+class TestDropPoint:
+    def test_the_drop_point_leans_towards_the_next_trip(self) -> None:
+        """Carrying from (1, 2) with the respawn due at (-2, -2), the drop y lies between the two,
+        and the way in plus out is shorter than dropping at the robot's own y."""
+        y = drop_y(1.0, 2.0, (-2.0, -2.0))
+        assert -2.0 < y < 2.0
+        hx = -3.25
+
+        def way(ly: float) -> float:
+            return math.hypot(1.0 - hx, 2.0 - ly) + math.hypot(-2.0 - hx, -2.0 - ly)
+
+        assert way(y) < way(2.0) - 1.0
+
+    def test_without_a_next_trip_it_is_the_robots_own_y(self) -> None:
+        assert drop_y(0.0, 1.2, None) == 1.2
+        assert drop_y(0.0, 2.9, None) == pytest.approx(2.55)

@@ -171,7 +171,7 @@ class TestKeepOut:
         h.world(1, Colour.RED, -2.5, 0.0)
         h.world(2, Colour.GREEN, -2.0, 0.6)
         h.world(3, Colour.BLUE, -2.2, -0.6)
-        acts = h.run(5)
+        acts = h.run(20)  # the pickup seen, it waits (0.1 s) for a map that shows it
         assert h.fleet.state == State.HOME.value
         (home,) = goals(acts)
         assert sorted((k.x, k.y) for k in home.goal.keep_out) == [(-2.5, 0.0), (-2.0, 0.6)]

@@ -47,6 +47,7 @@ from services.controller.fleet_plan import (
     Option,
     PlanParams,
     colour_focus,
+    drop_y,
     home_lane,
     options_free,
     options_holding,
@@ -188,6 +189,7 @@ class FleetStrategy(Strategy):
         self.search_left = 0
         self.last_keep_out_check = -math.inf
         self.sweep: list[tuple[float, float]] | None = None  # points left to sweep after a miss [m]
+        self.event_at: float | None = None  # newest holding change, until the map shows it [s]
         self.prospect_since: float | None = None  # prospecting for the dearest colour since [s]
         self.last_frame = -math.inf
         self.last_replan = -math.inf
@@ -345,6 +347,7 @@ class FleetStrategy(Strategy):
         if colour == self.holding:
             return
         before, self.holding = self.holding, colour
+        self.event_at = snap.now
         pose = snap.pose
         x, y = (pose.x, pose.y) if pose else (0.0, 0.0)
         if before is None and colour is not None:
@@ -458,6 +461,10 @@ class FleetStrategy(Strategy):
             self._cancel(actions)
             self._go(State.PARKED, "mission time is up", actions)
             return
+        if self.event_at is not None:
+            if self._map_fresh(snap.now) and self.map_stamp < self.event_at + 0.1 and snap.now - self.event_at < 0.6:
+                return  # the shared map does not show the pickup / swap / delivery yet
+            self.event_at = None
         self.decisions += 1
         self.last_replan = snap.now
         if self.holding is not None and self._prospecting(snap.now):
@@ -714,7 +721,7 @@ class FleetStrategy(Strategy):
             s.goal_y for r, s in self.peers.items()
             if r != self.ctx.robot and s.task == "HOME" and s.goal_y is not None and snap.now - s.stamp < 3.0
         ]  # fmt: skip
-        self.lane_y = home_lane(pose.y, others)
+        self.lane_y = home_lane(drop_y(pose.x, pose.y, self.held_cluster), others)
         self._go(State.HOME, why, actions)
         expected = self.params.plan.start_cost + max(0.0, pose.x - HOME_GOAL_X) / self.params.plan.speed
         self._send(snap, "HOME", HOME_GOAL_X, self.lane_y, actions, tolerance=0.1, expected=expected)

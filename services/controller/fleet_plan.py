@@ -189,6 +189,17 @@ def predicted_viewpoint(cx: float, cy: float, x: float, y: float, distance: floa
     return cx + distance * math.cos(base), cy + distance * math.sin(base)
 
 
+def drop_y(x: float, y: float, then: tuple[float, float] | None) -> float:
+    """Where on the home lane line to drop an item carried from (x, y) [m] when the next trip
+    will likely head for `then` (the held item's respawn cluster): the y that makes the way in
+    plus the way back out shortest; the robot's own y when there is no such point."""
+    if then is None:
+        return min(max(y, -HOME_Y_LIMIT), HOME_Y_LIMIT)
+    ys = np.linspace(-HOME_Y_LIMIT, HOME_Y_LIMIT, 52)
+    cost = np.hypot(x - HOME_GOAL_X, y - ys) + np.hypot(then[0] - HOME_GOAL_X, then[1] - ys)
+    return float(ys[int(np.argmin(cost))])
+
+
 def home_lane(y: float, others: Sequence[float]) -> float:
     """This robot's home drop y [m]: its own y within the lanes, moved off the drop points of
     robots already heading home so that no two queue at one spot."""
