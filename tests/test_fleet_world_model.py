@@ -12,7 +12,7 @@ import pytest
 from bus_schema import world
 from bus_schema.messages import Colour, Item
 from services.world_model import camera
-from services.world_model.fusion import WorldModel, nearest_centre
+from services.world_model.fusion import WorldModel, membership_centre, nearest_centre
 from services.world_model.history import PoseHistory
 from simulator import detection
 from simulator.engine import SimConfig, Simulation
@@ -230,6 +230,20 @@ class TestEvents:
         """A blue item near x = 0.4 belongs to a blue centre (x >= 1)."""
         assert nearest_centre(Colour.BLUE, 0.6, 0.1) == (1.0, 0.0)
         assert nearest_centre(Colour.RED, -1.4, -1.2) in {(-1.0, -2.0), (-2.0, -1.0)}
+
+    def test_an_item_far_from_its_colours_centres_belongs_to_the_cluster_it_lies_in(self) -> None:
+        """A blue first seen at (-2.1, -1.8) came in by a swap (or respawned there since): it
+        belongs to the cluster at (-2, -2), whatever colour that cluster was seeded with, and
+        its respawn is predicted there."""
+        assert membership_centre(Colour.BLUE, -2.1, -1.8) == (-2.0, -2.0)
+        assert membership_centre(Colour.BLUE, 1.3, 0.2) == (1.0, 0.0)  # its own colour's when close
+        model = WorldModel(coverage=False)
+        pose = (-3.2, -1.8, 0.0)
+        (tid,) = model.observe("robot1", 1.0, pose, detect(pose, [(-2.1, -1.8, Colour.BLUE)]))
+        assert model.tracks[tid].cluster == (-2.0, -2.0)
+        model.on_pickup("robot1", 2.0, -2.1, -1.8, Colour.BLUE)
+        ghost = model.tracks[model.on_delivery("robot1", 3.0, Colour.BLUE) or -1]
+        assert ghost.predicted and ghost.cluster == (-2.0, -2.0)
 
 
 class TestClaims:

@@ -67,7 +67,7 @@ from services.controller.strategy import (
     Transition,
 )
 from services.world_model import camera
-from services.world_model.fusion import Coverage, WorldModel, nearest_centre
+from services.world_model.fusion import Coverage, WorldModel, membership_centre
 from services.world_model.history import PoseHistory
 
 
@@ -354,7 +354,7 @@ class FleetStrategy(Strategy):
             self.local.on_pickup(self.ctx.robot, snap.now, x, y, colour)
             t = self.target
             self.held_cluster = (
-                self._cluster_of(t.item_id) if t is not None and t.colour == colour else nearest_centre(colour, x, y)
+                self._cluster_of(t.item_id) if t is not None and t.colour == colour else membership_centre(colour, x, y)
             )
             planned = t is not None and t.purpose == "pickup" and t.colour == colour
             actions.append(Log(f"picked up {colour.value} at ({x:.2f}, {y:.2f}){'' if planned else ' (unplanned)'}"))

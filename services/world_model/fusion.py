@@ -45,6 +45,9 @@ CENTRE_Y = (-2, 2)
 OBSTACLE_CELLS = frozenset({(1, 1), (1, -1), (-1, 1), (-1, -1)})
 
 
+MEMBER_RADIUS = 0.55  # an item lies within 0.5 m of its cluster centre; plus the estimate error [m]
+
+
 def nearest_centre(colour: Colour | None, x: float, y: float) -> tuple[float, float]:
     """The valid cluster centre nearest (x, y) [m] for an item seeded with `colour` (any colour's
     range when None)."""
@@ -58,6 +61,18 @@ def nearest_centre(colour: Colour | None, x: float, y: float) -> tuple[float, fl
             if d < best_d:
                 best, best_d = (float(cx), float(cy)), d
     return best
+
+
+def membership_centre(colour: Colour, x: float, y: float) -> tuple[float, float]:
+    """The centre of the cluster a free item of `colour` at (x, y) [m] belongs to. Every free item
+    lies within 0.5 m of its cluster's centre (placement, respawn, and a swap, which drops the
+    held item where the picked one lay and gives it the picked one's cluster), and centres are
+    1 m apart on the grid: the colour's own nearest centre when it is that close, else the
+    nearest centre of any colour (the item came in by a swap, or respawned there since)."""
+    own = nearest_centre(colour, x, y)
+    if math.hypot(own[0] - x, own[1] - y) <= MEMBER_RADIUS:
+        return own
+    return nearest_centre(None, x, y)
 
 
 @dataclass(frozen=True)
@@ -180,7 +195,7 @@ class WorldModel:
         observations: int = 1,
     ) -> Track:
         known = cluster is not None
-        centre = cluster if cluster is not None else nearest_centre(colour, float(mean[0]), float(mean[1]))
+        centre = cluster if cluster is not None else membership_centre(colour, float(mean[0]), float(mean[1]))
         track = Track(next(self._ids), colour, mean.copy(), cov.copy(), observations, stamp, stamp, centre, known, predicted)
         self.tracks[track.track_id] = track
         return track
@@ -216,7 +231,7 @@ class WorldModel:
         track.updated = stamp
         track.misses = 0
         if not track.membership_known:
-            track.cluster = nearest_centre(track.colour, track.x, track.y)
+            track.cluster = membership_centre(track.colour, track.x, track.y)
 
     def _mahalanobis(self, track: Track, m: Measurement) -> float:
         d = np.array([m.x, m.y]) - track.mean
@@ -414,7 +429,7 @@ class WorldModel:
         claimed = self.claims.get(robot, RobotClaims(0.0)).claimed
         track = self._nearest(colour, x, y, claimed)
         if track is None:
-            self.held_membership[robot] = nearest_centre(colour, x, y)
+            self.held_membership[robot] = membership_centre(colour, x, y)
             return None
         self.held_membership[robot] = track.cluster
         self._remove(track.track_id, f"picked up by {robot}")
@@ -429,9 +444,9 @@ class WorldModel:
             where, cluster = track.mean.copy(), track.cluster
             self._remove(track.track_id, f"swapped by {robot}")
         else:
-            where, cluster = np.array([x, y]), nearest_centre(picked, x, y)
+            where, cluster = np.array([x, y]), membership_centre(picked, x, y)
         if self.held_membership.get(robot) is None:
-            self.held_membership[robot] = nearest_centre(dropped, x, y)
+            self.held_membership[robot] = membership_centre(dropped, x, y)
         new = self._new_track(dropped, where, np.eye(2) * 0.06**2, stamp, cluster=cluster)
         return new.track_id
 
