@@ -86,7 +86,8 @@ class State(StrEnum):
 class FleetParams:
     """map_stale: the shared map counts as lost after [s]; claim_timeout: give up waiting for a
     grant [s]; resend_distance / resend_period: re-send an item goal when its estimate moved this
-    far [m], at most this often [s]; item_tolerance: item goal xy tolerance [m]; arrive_grace: wait
+    far [m], at most this often [s]; frame_wait: how long a camera frame may wait for the pose at
+    its stamp [s]; item_tolerance: item goal xy tolerance [m]; arrive_grace: wait
     for item_holders after arriving [s]; search_tries: local search goals after a miss;
     exclude_time: a failed item is left alone this long [s]; replan_period: re-evaluate options
     while approaching or exploring [s]; switch_gain: a new option must beat the current one by
@@ -117,6 +118,7 @@ class FleetParams:
     leg_timeout_factor: float = 2.5
     leg_timeout_slack: float = 15.0
     view_distance: float = 1.25
+    frame_wait: float = 0.5
     sweep_step: float = 0.14
     keep_out_radius: float = 0.24
     keep_out_period: float = 1.0
@@ -192,6 +194,8 @@ class FleetStrategy(Strategy):
         self.event_at: float | None = None  # newest holding change, until the map shows it [s]
         self.prospect_since: float | None = None  # prospecting for the dearest colour since [s]
         self.last_frame = -math.inf
+        self.frame_stamp = -math.inf  # stamp of the newest frame measured [s]
+        self.pending_frames: list[ItemList] = []
         self.last_replan = -math.inf
         self.last_state_pub = -math.inf
         self.published: tuple[object, ...] = ()
@@ -291,19 +295,28 @@ class FleetStrategy(Strategy):
         return None
 
     def _own_frame(self, snap: Snapshot) -> list[tuple[camera.Measurement, Colour]]:
-        """Measurements of this robot's newest camera frame (once per frame), also fed to the
-        local model."""
+        """Measurements of this robot's camera frames (once per frame), also fed to the local
+        model. A frame newer than the newest pose waits (up to `frame_wait` [s]) for the pose at
+        its stamp: the pose comes through its own service and may trail the camera."""
         items: ItemList | None = snap.items
-        if items is None or items.stamp <= self.last_frame:
-            return []
-        self.last_frame = items.stamp
-        pose = self.history.at(items.stamp)
-        if pose is None:
-            return []
-        self.local.observe(
-            self.ctx.robot, items.stamp, pose, items.items, other_robots=self._others_xy(), f=self.ctx.focal_length
-        )
-        return [(camera.measure(pose, item, self.ctx.focal_length), item.colour) for item in items.items]
+        if items is not None and items.stamp > self.last_frame:
+            self.last_frame = items.stamp
+            self.pending_frames.append(items)
+        out: list[tuple[camera.Measurement, Colour]] = []
+        keep: list[ItemList] = []
+        for frame in self.pending_frames:
+            pose = self.history.at(frame.stamp, slack=0.0) if frame.stamp <= self.history.newest else None
+            if pose is None:
+                if frame.stamp > self.history.newest and snap.now - frame.stamp < self.params.frame_wait:
+                    keep.append(frame)
+                continue
+            self.local.observe(
+                self.ctx.robot, frame.stamp, pose, frame.items, other_robots=self._others_xy(), f=self.ctx.focal_length
+            )
+            out = [(camera.measure(pose, item, self.ctx.focal_length), item.colour) for item in frame.items]
+            self.frame_stamp = frame.stamp
+        self.pending_frames = keep[-5:]
+        return out
 
     # --- the step ------------------------------------------------------------------------------
 
@@ -591,7 +604,7 @@ class FleetStrategy(Strategy):
                 cov = np.linalg.inv(info + info_m)
                 mean = cov @ (info @ np.array([t.x, t.y]) + info_m @ np.array([best.x, best.y]))
                 t.x, t.y, t.cov = float(mean[0]), float(mean[1]), cov
-            t.own_seen = self.last_frame
+            t.own_seen = self.frame_stamp
             moved = True
         elif self._map_fresh(snap.now):
             item = self._find(t.item_id)

@@ -114,7 +114,9 @@ class WorldModelService:
                          h.item_colour.value, x, y, tid)  # fmt: skip
             elif before[0] and not h.holding_item and before[1] is not None:
                 tid = self.model.on_delivery(h.robot_id, msg.stamp, Colour(before[1]))
-                log.info("%s delivered %s: respawn predicted as track %s", h.robot_id, before[1], tid)
+                ghost = self.model.tracks.get(tid) if tid is not None else None
+                where = f" in the cluster at ({ghost.cluster[0]:.0f}, {ghost.cluster[1]:.0f})" if ghost is not None else ""
+                log.info("%s delivered %s: respawn predicted as track %s%s", h.robot_id, before[1], tid, where)
 
     def on_fleet_state(self, msg: FleetState) -> None:
         self.model.update_claims(msg.robot_id, msg.stamp, msg.want, msg.claimed)
