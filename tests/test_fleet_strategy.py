@@ -49,11 +49,14 @@ class Harness:
         self.last: list[Action] = []
         self.plan: NavPlan | None = None  # this robot's plan, as the planner would publish it
 
-    def world(self, item_id: int, colour: Colour, x: float, y: float, claimed_by: str | None = None) -> None:
+    def world(
+        self, item_id: int, colour: Colour, x: float, y: float, claimed_by: str | None = None, *, predicted: bool = False
+    ) -> None:
         value = {Colour.RED: 5, Colour.GREEN: 10, Colour.BLUE: 15}[colour]
         self.map = [i for i in self.map if i.item_id != item_id] + [
-            WorldItem(item_id=item_id, colour=colour, value=value, x=x, y=y, sigma=0.05, observations=3, last_seen=1.0,
-                      cluster_x=float(round(x)), cluster_y=float(round(y)), claimed_by=claimed_by)
+            WorldItem(item_id=item_id, colour=colour, value=value, x=x, y=y, sigma=0.3 if predicted else 0.05,
+                      observations=0 if predicted else 3, last_seen=1.0, cluster_x=float(round(x)),
+                      cluster_y=float(round(y)), claimed_by=claimed_by, predicted=predicted)
         ]  # fmt: skip
 
     def grant_wanted(self) -> None:
@@ -62,7 +65,7 @@ class Harness:
             for tid in self.state.want:
                 old = next(i for i in self.map if i.item_id == tid)
                 if old.claimed_by is None:
-                    self.world(tid, old.colour, old.x, old.y, "robot1")
+                    self.world(tid, old.colour, old.x, old.y, "robot1", predicted=old.predicted)
 
     def published(self) -> list[FleetState]:
         return [a.message for a in self.last if isinstance(a, Publish) and isinstance(a.message, FleetState)]
@@ -159,6 +162,27 @@ class TestMissedPickup:
         assert all(math.hypot(x, y) > 0.3 for x, y in searched[3:])  # backed off to look
         assert h.fleet.state in {State.EXPLORE.value, State.DECIDE.value}
         assert h.fleet.excluded.get(7, 0.0) > h.now
+
+
+class TestPredictedRespawn:
+    def test_a_respawn_not_in_view_is_looked_for_from_a_second_side_then_left(self, explorer: Explorer) -> None:
+        """A predicted respawn is looked for from 1.25 m off its cluster centre, facing it; not seen
+        there (two items in line may merge into one dropped blob), from further round the
+        cluster; not seen there either, it is left alone for a while."""
+        h = Harness(explorer)
+        h.pose = (-3.2, -0.9, 0.0)
+        h.world(9, Colour.BLUE, -2.0, -1.0, predicted=True)
+        acts = h.run(5)
+        first = goals(acts)[-1].goal
+        assert math.hypot(first.x + 2.0, first.y + 1.0) == pytest.approx(1.25, abs=0.01)
+        assert first.yaw == pytest.approx(math.atan2(-1.0 - first.y, -2.0 - first.x), abs=0.01)
+        acts = h.run(80, GoalResponse(first.goal_id, True), NavResult(first.goal_id, NavState.SUCCEEDED))
+        second = goals(acts)[-1].goal
+        assert math.hypot(second.x + 2.0, second.y + 1.0) == pytest.approx(1.25, abs=0.01)
+        assert math.hypot(second.x - first.x, second.y - first.y) > 0.6
+        acts = h.run(80, GoalResponse(second.goal_id, True), NavResult(second.goal_id, NavState.SUCCEEDED))
+        assert h.fleet.excluded.get(9, 0.0) > h.now
+        assert h.fleet.state != State.APPROACH.value
 
 
 class TestKeepOut:

@@ -94,7 +94,8 @@ class FleetParams:
     this factor; state_period: FleetState heartbeat [s]; leg_timeout_*: a leg is abandoned after
     its expected time times the factor plus the slack [s]; gate: own-detection match radius around
     the target estimate [m]; view_distance: a predicted respawn is looked for from this far from
-    its cluster centre, where the whole cluster fits in the camera's view [m]; sweep_step: how
+    its cluster centre, where the whole cluster fits in the camera's view [m], from up to
+    respawn_looks viewpoints round the cluster; sweep_step: how
     far from a missed item's estimate the sweep goes [m]; keep_out_radius:
     around each item a holding robot must not drive over (the pickup radius plus the
     path-following error) [m]; keep_out_period: how often the
@@ -118,6 +119,7 @@ class FleetParams:
     leg_timeout_factor: float = 2.5
     leg_timeout_slack: float = 15.0
     view_distance: float = 1.25
+    respawn_looks: int = 2
     frame_wait: float = 0.5
     sweep_step: float = 0.14
     keep_out_radius: float = 0.24
@@ -189,6 +191,7 @@ class FleetStrategy(Strategy):
         self.claim_since = 0.0
         self.arrived_at: float | None = None
         self.search_left = 0
+        self.looks_left = 0
         self.last_keep_out_check = -math.inf
         self.sweep: list[tuple[float, float]] | None = None  # points left to sweep after a miss [m]
         self.event_at: float | None = None  # newest holding change, until the map shows it [s]
@@ -550,6 +553,7 @@ class FleetStrategy(Strategy):
         s = max(item.sigma, 0.05)
         self.target = _Target(item.item_id, item.colour, item.x, item.y, np.eye(2) * s * s, purpose, item.predicted)
         self.search_left = self.params.search_tries
+        self.looks_left = self.params.respawn_looks - 1
         self.sweep = None
         self.arrived_at = None
         self._go(State.APPROACH, f"{purpose} {item.colour.value} #{item.item_id}: {why}", actions)
@@ -655,6 +659,15 @@ class FleetStrategy(Strategy):
         if self.arrived_at is not None and snap.now - self.arrived_at >= grace:
             self.arrived_at = None
             if t.predicted:
+                if self.looks_left > 0:
+                    # Two items of one colour in line merge into one blob the detector may drop:
+                    # look again from further round the cluster.
+                    self.looks_left -= 1
+                    a = math.atan2(pose.y - t.y, pose.x - t.x) + (0.9 if self.looks_left % 2 else -0.9)
+                    vx, vy = predicted_viewpoint(t.x, t.y, t.x + math.cos(a), t.y + math.sin(a), self.params.view_distance)
+                    actions.append(Log(f"predicted respawn #{t.item_id} not in view: looking from ({vx:.2f}, {vy:.2f})"))
+                    self._send(snap, "ITEM", vx, vy, actions, yaw=math.atan2(t.y - vy, t.x - vx), tolerance=0.2, expected=8.0)
+                    return
                 self._fail_target(snap, actions, "predicted respawn not found")
                 return
             self._start_search(snap, actions)
@@ -694,7 +707,11 @@ class FleetStrategy(Strategy):
                 (math.cos(a), math.sin(a)), (-math.sin(a), math.cos(a)), (math.sin(a), -math.cos(a)))]  # fmt: skip
         if self.sweep:
             sx, sy = self.sweep.pop(0)
-            self._go(State.SEARCH, f"missed #{t.item_id}: sweeping the spot", actions)
+            self._go(
+                State.SEARCH,
+                f"missed #{t.item_id} at ({t.x:.2f}, {t.y:.2f}) from ({pose.x:.2f}, {pose.y:.2f}): sweeping",
+                actions,
+            )
             self.arrived_at = None
             self._send(snap, "SEARCH", sx, sy, actions, tolerance=0.05, expected=4.0)
             return
