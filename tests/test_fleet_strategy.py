@@ -13,6 +13,7 @@ from test_fleet_world_model import detect
 
 from bus_schema import keys
 from bus_schema.messages import (
+    ITEM_VALUES,
     Colour,
     FleetState,
     ItemHolder,
@@ -44,6 +45,7 @@ class Harness:
         self.pose = (-1.5, 0.0, 0.0)
         self.map: list[WorldItem] = []
         self.holding = False
+        self.colour = Colour.BLUE  # of the held item
         self.seen: list[tuple[float, float, Colour]] = []  # true items the camera reports
         self.state: FleetState | None = None  # newest FleetState robot1 published
         self.last: list[Action] = []
@@ -76,8 +78,8 @@ class Harness:
         extras: dict[str, dict[str, BaseModel]] = {
             "world": {"world/items": WorldItems(stamp=self.now, items=self.map)},
             "holders": {"item_holders": ItemHolders(stamp=self.now, data=[
-                ItemHolder(robot_id="robot1", holding_item=self.holding,
-                           item_colour=Colour.BLUE if self.holding else None, item_value=15 if self.holding else 0)])},
+                ItemHolder(robot_id="robot1", holding_item=self.holding, item_colour=self.colour if self.holding else None,
+                           item_value=ITEM_VALUES[self.colour] if self.holding else 0)])},
         }  # fmt: skip
         if self.plan is not None:
             extras["plans"] = {keys.nav_plan("robot1"): self.plan}
@@ -183,6 +185,28 @@ class TestPredictedRespawn:
         acts = h.run(80, GoalResponse(second.goal_id, True), NavResult(second.goal_id, NavState.SUCCEEDED))
         assert h.fleet.excluded.get(9, 0.0) > h.now
         assert h.fleet.state != State.APPROACH.value
+
+
+class TestProspect:
+    def test_with_no_blue_known_it_carries_a_red_into_the_blue_zone_and_swaps_there(self, explorer: Explorer) -> None:
+        """Only a red known: robot1 picks it up, explores where blue clusters can lie (x >= 0.4)
+        with it, and once a blue shows up in the map goes to swap the red for it."""
+        h = Harness(explorer)
+        h.pose = (-3.2, 0.0, 0.0)
+        h.world(1, Colour.RED, -2.2, 0.3)
+        h.run(5)
+        assert h.state is not None and h.state.task == "PROSPECT" and h.state.want == [1]
+        h.map = []  # picked up: the red is off the map and in the gripper
+        h.holding, h.colour = True, Colour.RED
+        acts = h.run(30)
+        explore = [g.goal for g in goals(acts) if g.goal.behaviour == "EXPLORE"]
+        assert explore and all(g.x >= -0.6 for g in explore)
+        assert h.fleet.state == State.EXPLORE.value
+        h.pose = (0.3, 0.2, 0.0)  # out in the blue zone when a blue shows up
+        h.world(7, Colour.BLUE, 1.5, 1.0)
+        acts = h.run(150)
+        assert h.fleet.state in {State.CLAIM.value, State.APPROACH.value}
+        assert h.fleet.want == [7] or (h.fleet.target is not None and h.fleet.target.item_id == 7)
 
 
 class TestKeepOut:

@@ -103,7 +103,8 @@ class FleetParams:
     dearest colour is known, one robot picks up a cheap item and explores that colour's zone with
     it (so that the first dear item found is swapped for at once), when at least
     prospect_min_remaining [s] are left, for at most prospect_limit [s], until less than
-    prospect_done of the zone is stale."""
+    prospect_done of the zone is stale (after prospect_min_time [s]: items of one colour in line
+    merge into blobs the detector drops, so a zone seen once may still hide a cluster)."""
 
     map_stale: float = 1.5
     claim_timeout: float = 1.0
@@ -126,7 +127,8 @@ class FleetParams:
     keep_out_period: float = 1.0
     prospect_min_remaining: float = 120.0
     prospect_limit: float = 90.0
-    prospect_done: float = 0.2
+    prospect_done: float = 0.1
+    prospect_min_time: float = 30.0
     gate: float = 0.35
     plan: PlanParams = field(default_factory=PlanParams)
 
@@ -843,7 +845,7 @@ class FleetStrategy(Strategy):
             ages = np.asarray(self.coverage.age, dtype=np.float64)
             zone = colour_focus(self.cells[0], TOP, outside=0.0) * (np.abs(self.cells[1]) <= 2.6)
             stale = float(np.sum(zone * (ages > 60.0)) / max(1.0, float(np.sum(zone))))
-            if stale < self.params.prospect_done:
+            if stale < self.params.prospect_done and now - since > self.params.prospect_min_time:
                 return False
         return True
 
