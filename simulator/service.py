@@ -542,6 +542,7 @@ async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Eve
             item = sim.rules.items[ev.item_id]
             drop = sim.rules.items[ev.other_item] if ev.other_item is not None else None
             more = f", dropped {drop.colour.value} #{drop.item_id} there" if drop is not None else ""
+            more += ": respawned there" if ev.kind == "delivery" else ""
             log.info("sim %.1f s: %s %s %s #%d (cluster %d) at (%.2f, %.2f)%s", ev.stamp, ev.robot, ev.kind,
                      item.colour.value, ev.item_id, item.cluster, drop.x if drop else item.x, drop.y if drop else item.y,
                      more)  # fmt: skip
