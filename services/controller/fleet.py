@@ -3,15 +3,18 @@ per round-trip time (swaps included), approach on fresh detections and explore s
 
 Inputs beyond the seed's: the fused item map and coverage of `services.world_model`, every
 robot's FleetState (claims, goals), item_holders (the held colour), poses of the others, and this
-robot's own nav plan (to route a held item around cheaper ones it would otherwise swap for).
+robot's own nav plan (to see whether a held item's goal needs keep-outs it lacks).
 
 States: DECIDE picks the best option (fleet_plan) and asks for its items; CLAIM waits until the
 world model grants them to this robot (claims are exclusive); APPROACH drives to the item to pick
 up or swap for, its estimate refined by this robot's own detections (camera offset included) and
-the goal re-sent when the estimate moves; SEARCH looks around after a missed pickup; HOME drives
-to this robot's own drop lane; EXPLORE drives to the viewpoint with the most stale item-bearing
-floor in view. Any holding change (pickup, swap, delivery) re-plans at once. While the shared map
-is stale the robot runs a local model of its own detections and claims nothing.
+the goal re-sent when the estimate moves, or looks at a predicted respawn's whole cluster; SEARCH
+sweeps the spot and looks again after a missed pickup; HOME drives to this robot's own drop lane;
+EXPLORE drives to the viewpoint with the most stale item-bearing floor in view (while no blue is
+known, one robot does so carrying a cheap item to swap). Any holding change (pickup, swap,
+delivery) re-plans once the shared map shows it. While holding, every goal carries keep-out discs
+around the cheaper items the arena would swap in. While the shared map is stale the robot runs a
+local model of its own detections and claims nothing.
 """
 
 from __future__ import annotations
