@@ -45,6 +45,7 @@ from bus_schema.messages import (
 )
 from services.controller.fleet_plan import (
     HOME_GOAL_X,
+    ITEM_ZONE,
     Explorer,
     ItemView,
     Option,
@@ -182,6 +183,8 @@ class FleetStrategy(Strategy):
         self.local = WorldModel(coverage=False)
         cov = Coverage()
         self.cells = cov.centres()
+        # Where the dearest colour's clusters can lie, as a 0/1 weight per coverage cell.
+        self.top_zone = colour_focus(self.cells[0], TOP, outside=0.0) * (np.abs(self.cells[1]) <= ITEM_ZONE)
         self.explorer = explorer or Explorer(*self.cells)
         self.goal: _Goal | None = None
         self.option: Option | None = None
@@ -770,12 +773,17 @@ class FleetStrategy(Strategy):
 
     # --- exploring -----------------------------------------------------------------------------
 
+    def _coverage_ages(self) -> np.ndarray | None:
+        """Seconds since each coverage cell was last seen, from the shared map (None without one)."""
+        if self.coverage is not None and self.coverage.width * self.coverage.height == len(self.cells[0]):
+            return np.asarray(self.coverage.age, dtype=np.float64)
+        return None
+
     def _start_explore(self, snap: Snapshot, actions: list[Action], why: str) -> None:
         pose = snap.pose
         assert pose is not None
-        if self.coverage is not None and self.coverage.width * self.coverage.height == len(self.cells[0]):
-            ages = np.asarray(self.coverage.age, dtype=np.float64)
-        else:
+        ages = self._coverage_ages()
+        if ages is None:
             ages = np.full(len(self.cells[0]), 999.0)
         others = [
             (s.goal_x, s.goal_y) for r, s in self.peers.items()
@@ -844,9 +852,9 @@ class FleetStrategy(Strategy):
             return False
         if now - since > self.params.prospect_limit or self._remaining(now) < self.params.prospect_min_remaining / 2:
             return False
-        if self.coverage is not None and self.coverage.width * self.coverage.height == len(self.cells[0]):
-            ages = np.asarray(self.coverage.age, dtype=np.float64)
-            zone = colour_focus(self.cells[0], TOP, outside=0.0) * (np.abs(self.cells[1]) <= 2.6)
+        ages = self._coverage_ages()
+        if ages is not None:
+            zone = self.top_zone
             stale = float(np.sum(zone * (ages > 60.0)) / max(1.0, float(np.sum(zone))))
             if stale < self.params.prospect_done and now - since > self.params.prospect_min_time:
                 return False
