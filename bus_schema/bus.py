@@ -2,9 +2,17 @@
 liveliness over one zenoh session.
 
 Zenoh calls its callbacks on its own threads; every callback here only copies the key and the
-payload bytes and hands them to the event loop with `call_soon_threadsafe`. Decoding,
-validation and user code run on the loop. A payload that fails validation is logged (rate
-limited) with its key and error and dropped; the subscription keeps working.
+payload bytes and hands them to the event loop. Decoding, validation and user code run on the
+loop. A payload that fails validation is logged (rate limited) with its key and error and
+dropped; the subscription keeps working.
+
+Handing a sample to the loop costs far more than decoding it (a thread switch, the GIL and a
+wake-up of the loop), so the bus keeps that cost down two ways: subscriber callbacks run on the
+zenoh thread that received the sample (no Python thread per subscription, and samples of one
+session reach the loop in arrival order), and samples that arrive while the loop has not yet
+run the previous hand-over join it instead of waking the loop again. A loop that reads its
+inputs only at its own ticks goes further: its subscriptions share an `Inbox`, which collects
+samples without waking the loop at all, and the loop drains it when it ticks.
 """
 
 from __future__ import annotations
@@ -78,6 +86,45 @@ class Envelope(Generic[M]):
     key: str  # relative to the namespace
     msg: M
     received: float  # wall clock, time.monotonic() [s]
+
+
+# zenoh-python runs a plain callable on a Python thread of its own per subscription ("indirect");
+# ours only copy bytes and append to a deque, so they run on zenoh's receiving thread instead.
+_DIRECT = zenoh.handlers.Callback
+
+
+def _direct(callback: Callable[[Any], None], drop: Callable[[], None] | None = None) -> Any:
+    return _DIRECT(callback, drop, indirect=False)
+
+
+class Inbox:
+    """Samples of several subscriptions, collected on zenoh's thread without waking the loop.
+
+    `drain()`, called by the loop at its own pace (a control tick), decodes and dispatches them
+    to their subscriptions in arrival order, exactly as they would have been dispatched one by
+    one. Until then a subscription of the inbox shows the samples drained so far.
+    """
+
+    def __init__(self) -> None:
+        self._raw: deque[tuple[Callable[[str, bytes], None], str, bytes]] = deque()
+        self.drained = 0
+
+    def _put(self, on_payload: Callable[[str, bytes], None], key: str, payload: bytes) -> None:
+        self._raw.append((on_payload, key, payload))  # zenoh thread: deque.append is atomic
+
+    def __len__(self) -> int:
+        return len(self._raw)
+
+    def drain(self) -> int:
+        """Dispatch every sample collected so far; returns how many."""
+        n = 0
+        raw = self._raw
+        while raw:
+            on_payload, key, payload = raw.popleft()
+            on_payload(key, payload)
+            n += 1
+        self.drained += n
+        return n
 
 
 class _Subscription(Generic[M]):
@@ -258,6 +305,9 @@ class Bus:
         self._tasks: set[asyncio.Task[None]] = set()
         self._closed = False
         self._ids = itertools.count()
+        # Samples handed to the loop, and whether a hand-over is already scheduled (see _hand_over).
+        self._pending: deque[tuple[Callable[[str, bytes], None], str, bytes]] = deque()
+        self._scheduled = False
 
     @classmethod
     @contextlib.asynccontextmanager
@@ -314,38 +364,63 @@ class Bus:
 
     # --- subscribe --------------------------------------------------------------------------
 
-    def _hand_over(self, on_payload: Callable[[str, bytes], None]) -> Callable[[zenoh.Sample], None]:
+    def _dispatch(self) -> None:
+        # The loop: run every sample handed over so far, in arrival order.
+        self._scheduled = False
+        pending = self._pending
+        while pending:
+            on_payload, key, payload = pending.popleft()
+            on_payload(key, payload)
+
+    def _hand_over(self, on_payload: Callable[[str, bytes], None], inbox: Inbox | None = None) -> Any:
         loop = self.loop
+        pending = self._pending
 
         def callback(sample: zenoh.Sample) -> None:
             # zenoh thread: copy out and hand over, nothing more (the loop may be closing).
-            with contextlib.suppress(RuntimeError):
-                loop.call_soon_threadsafe(on_payload, str(sample.key_expr), sample.payload.to_bytes())
+            item = (on_payload, str(sample.key_expr), sample.payload.to_bytes())
+            if inbox is not None:
+                inbox._put(*item)
+                return
+            pending.append(item)
+            # `_scheduled` is True only while a dispatch is scheduled and has not started (it
+            # clears the flag first), so that dispatch will see this sample: no wake-up needed.
+            if not self._scheduled:
+                self._scheduled = True
+                try:
+                    loop.call_soon_threadsafe(self._dispatch)
+                except RuntimeError:
+                    self._scheduled = False
 
-        return callback
+        return _direct(callback)
 
-    def latest(self, rel: str, message_type: type[M]) -> Latest[M]:
+    def latest(self, rel: str, message_type: type[M], inbox: Inbox | None = None) -> Latest[M]:
+        """The newest message per key on `rel`. With an `inbox`, samples wait there (no loop
+        wake-up) until the owner drains it; `next()` then only returns after a drain."""
         sub = Latest(self, rel, message_type)
-        sub._zsub = self.session.declare_subscriber(self.key(rel), self._hand_over(sub._on_payload))
+        sub._zsub = self.session.declare_subscriber(self.key(rel), self._hand_over(sub._on_payload, inbox))
         self._declared.append(sub)
         return sub
 
-    def reliable(self, rel: str, message_type: type[M], maxsize: int = 1000, history: int = 0) -> Reliable[M]:
+    def reliable(
+        self, rel: str, message_type: type[M], maxsize: int = 1000, history: int = 0, inbox: Inbox | None = None
+    ) -> Reliable[M]:
         """A bounded queue of every message on `rel`. With `history` > 0 it is a zenoh-ext
         AdvancedSubscriber: it first receives up to `history` cached samples of each
-        `publish_kept` publisher, and recovers samples missed while the router was away."""
+        `publish_kept` publisher, and recovers samples missed while the router was away. With an
+        `inbox`, samples reach the queue when the owner drains the inbox."""
         sub = Reliable(self, rel, message_type, maxsize)
         if history > 0:
             sub._zsub = zenoh.ext.declare_advanced_subscriber(
                 self.session,
                 self.key(rel),
-                self._hand_over(sub._on_payload),
+                self._hand_over(sub._on_payload, inbox),
                 history=zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=history),
                 recovery=zenoh.ext.RecoveryConfig(periodic_queries=None, heartbeat=True),
                 subscriber_detection=True,
             )
         else:
-            sub._zsub = self.session.declare_subscriber(self.key(rel), self._hand_over(sub._on_payload))
+            sub._zsub = self.session.declare_subscriber(self.key(rel), self._hand_over(sub._on_payload, inbox))
         self._declared.append(sub)
         return sub
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import heapq
 import itertools
+import math
 from collections.abc import AsyncIterator
 
 from bus_schema import keys
@@ -76,13 +77,28 @@ class Clock:
         await self.sleep_until(self.now + dt)
 
     async def every(self, period: float) -> AsyncIterator[float]:
-        """Yield the sim time at a fixed rate without drift; skips ticks that are already past."""
+        """Yield the sim time at a fixed rate without drift; skips ticks that are already past.
+
+        Ticks after the first lie on the grid of multiples of `period`, so loops of one rate
+        (and of rates that divide each other) wake at the same stamps, and the simulator
+        publishes one clock sample for all of them (a restarted loop rejoins the grid).
+        """
         if not self.started.is_set():
             await self.started.wait()
-        tick = self.now
+        tick = grid_after(self.now, period)
         while True:
             yield self.now
-            tick += period
             if tick < self.now - period:  # fell behind by more than a period: re-anchor
-                tick = self.now + period
+                tick = grid_after(self.now, period)
             await self.sleep_until(tick)
+            tick = grid_after(tick, period)
+
+
+def grid_at_or_after(stamp: float, period: float) -> float:
+    """The first multiple of `period` [s] at or after `stamp` [s] (rounded to the nanosecond)."""
+    return round(math.ceil(stamp / period - 1e-6) * period, 9)
+
+
+def grid_after(stamp: float, period: float) -> float:
+    """The first multiple of `period` [s] after `stamp` [s] (rounded to the nanosecond)."""
+    return round((math.floor(stamp / period + 1e-6) + 1) * period, 9)

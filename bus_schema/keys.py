@@ -132,9 +132,11 @@ def fleet_state(robot: str) -> str:
 
 
 # Events that must not be lost under congestion (a dropped item log is a lost log.csv row, a
-# dropped final status strands a controller): their publishers block briefly instead of dropping.
-# Streams (clock, odometry, scans, detections, pose, feedback) keep zenoh's default drop.
-_MUST_ARRIVE_SUFFIXES = ("item_log", "item_holders", "estop", "nav/status", "state", "mission", "pace")
+# dropped final status strands a controller, a dropped clock sample leaves the participants that
+# wait for it asleep: the simulator publishes only the stamps someone awaits): their publishers
+# block briefly instead of dropping. Streams (odometry, scans, detections, pose, feedback) keep
+# zenoh's default drop.
+_MUST_ARRIVE_SUFFIXES = ("item_log", "item_holders", "estop", "nav/status", "state", "mission", "pace", "clock")
 
 
 def must_arrive(rel: str) -> bool:

@@ -15,10 +15,10 @@ from __future__ import annotations
 import asyncio
 import itertools
 import uuid
-from collections import OrderedDict
+from collections import OrderedDict, deque
 
 from bus_schema import keys
-from bus_schema.bus import Bus, Envelope
+from bus_schema.bus import Bus, Envelope, Inbox
 from bus_schema.messages import (
     NavCancel,
     NavCancelResponse,
@@ -32,12 +32,14 @@ from bus_schema.messages import (
 
 TERMINAL = frozenset({NavState.SUCCEEDED, NavState.ABORTED, NavState.CANCELED})
 _KEEP = 64  # goals whose status / feedback are remembered
+_RECENT = 16  # feedback messages kept for ticks that run after newer ones arrived
 
 
 class NavClient:
     """NavigateToPose client for one robot. Create it inside the running event loop."""
 
-    def __init__(self, bus: Bus, robot: str, goal_timeout: float = 2.0) -> None:
+    def __init__(self, bus: Bus, robot: str, goal_timeout: float = 2.0, inbox: Inbox | None = None) -> None:
+        """With an `inbox`, status and feedback arrive when its owner drains it (before `poll`)."""
         self.bus = bus
         self.robot = robot
         self.goal_timeout = goal_timeout  # wall [s] to wait for the goal / cancel reply
@@ -45,9 +47,12 @@ class NavClient:
         self._ids = itertools.count(1)
         self._status: OrderedDict[str, NavStatus] = OrderedDict()
         self._feedback: OrderedDict[str, NavFeedback] = OrderedDict()
+        self._recent_feedback: deque[NavFeedback] = deque(maxlen=_RECENT)
         self._fresh: list[NavStatus] = []
-        self._status_sub = bus.reliable(keys.nav_status(robot), NavStatus, maxsize=256)
-        self._feedback_sub = bus.latest(keys.nav_feedback(robot), NavFeedback)
+        self._later: list[NavStatus] = []  # received, stamped after the time polled for
+        self._inbox = inbox
+        self._status_sub = bus.reliable(keys.nav_status(robot), NavStatus, maxsize=256, inbox=inbox)
+        self._feedback_sub = bus.latest(keys.nav_feedback(robot), NavFeedback, inbox=inbox)
         self._feedback_sub.on_update.append(self._on_feedback)
         self._open: set[str] = set()  # goals accepted and not yet final
         self._navigator = bus.alive(keys.alive(f"nav_planner-{robot}"))
@@ -68,6 +73,7 @@ class NavClient:
 
     def _on_feedback(self, env: Envelope[NavFeedback]) -> None:
         self._remember(self._feedback, env.msg.goal_id, env.msg)
+        self._recent_feedback.append(env.msg)
 
     def _on_navigator(self, key: str, alive: bool) -> None:
         del key
@@ -87,10 +93,22 @@ class NavClient:
         self._remember(self._status, status.goal_id, status)
         self._fresh.append(status)
 
-    def poll(self) -> list[NavStatus]:
-        """Drain the status queue; returns the statuses received since the last call, in order."""
+    def poll(self, until: float | None = None) -> list[NavStatus]:
+        """Drain the status queue; returns the statuses received since the last call, in order.
+
+        With `until` [sim s], statuses stamped later stay queued for a later call: a loop that
+        runs its ticks after the fact (services.controller) sees each at the tick of its stamp.
+        """
         while (env := self._status_sub.get_nowait()) is not None:
-            self._ingest(env.msg)
+            self._later.append(env.msg)
+        if until is None:
+            ready, self._later = self._later, []
+        else:
+            ready = [m for m in self._later if m.stamp <= until + 1e-9]
+            if ready:
+                self._later = [m for m in self._later if m.stamp > until + 1e-9]
+        for msg in ready:
+            self._ingest(msg)
         fresh, self._fresh = self._fresh, []
         return fresh
 
@@ -98,9 +116,15 @@ class NavClient:
         """The newest status of `goal_id` seen by `poll`."""
         return self._status.get(goal_id)
 
-    def feedback(self, goal_id: str) -> NavFeedback | None:
-        """The newest feedback about `goal_id`."""
-        return self._feedback.get(goal_id)
+    def feedback(self, goal_id: str, until: float | None = None) -> NavFeedback | None:
+        """The newest feedback about `goal_id` (stamped at or before `until` [sim s], if given)."""
+        if until is None:
+            return self._feedback.get(goal_id)
+        for msg in reversed(self._recent_feedback):
+            if msg.goal_id == goal_id and msg.stamp <= until + 1e-9:
+                return msg
+        newest = self._feedback.get(goal_id)
+        return newest if newest is not None and newest.stamp <= until + 1e-9 else None
 
     # --- requests ------------------------------------------------------------------------------
 
@@ -123,10 +147,16 @@ class NavClient:
     async def wait_result(self, goal_id: str, timeout: float | None = None) -> NavStatus:
         """Wait for the final status of `goal_id` (wall `timeout` [s]); raises TimeoutError.
 
-        Statuses consumed here are still returned by the next `poll`.
+        Statuses consumed here are still returned by the next `poll`. Not for a client with an
+        inbox: its statuses arrive only when the owner drains it.
         """
+        if self._inbox is not None:
+            raise RuntimeError("wait_result needs a NavClient without an inbox")
 
         async def _wait() -> NavStatus:
+            later, self._later = self._later, []
+            for msg in later:
+                self._ingest(msg)
             while True:
                 while (env := self._status_sub.get_nowait()) is not None:
                     self._ingest(env.msg)

@@ -118,3 +118,42 @@ class WallPacer:
 def participant_name(key: str) -> str:
     """`pace/controller-robot1` or `alive/pace/controller-robot1` -> `controller-robot1`."""
     return key.rsplit("/", 1)[-1]
+
+
+@dataclass
+class ClockSchedule:
+    """When the simulator publishes `auro/clock`: only when someone needs it.
+
+    Every paced participant says which sim time it sleeps until (its ack's `awaiting`), so the
+    clock is published on the first step at or after any stamp a live participant awaits, when a
+    participant has joined without acking yet (it waits for its first sample), and otherwise at
+    least every `heartbeat` sim seconds for observers that only watch it (progress displays).
+    Between those stamps nobody is waiting for the clock, and a sample would only cost every
+    subscriber a wake-up.
+
+    heartbeat: the longest gap between two published stamps [sim s]
+    """
+
+    heartbeat: float = 0.1
+    last: float = -math.inf  # the newest published stamp [s]
+    _announce: bool = True  # publish on the next chance regardless (a newcomer waits for a sample)
+
+    def joined(self) -> None:
+        """A participant joined: it waits for a clock sample before it can ack."""
+        self._announce = True
+
+    def due(self, now: float, live: Iterable[str], acks: Mapping[str, float]) -> bool:
+        """Must the clock be published at sim time `now` [s]?"""
+        if now <= self.last + _EPS:
+            return False
+        if self._announce or now - self.last >= self.heartbeat - _EPS:
+            return True
+        for name in live:
+            awaiting = acks.get(name)
+            if awaiting is None or self.last + _EPS < awaiting <= now + _EPS:
+                return True
+        return False
+
+    def published(self, now: float) -> None:
+        self.last = now
+        self._announce = False

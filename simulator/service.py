@@ -1,7 +1,8 @@
 """`python -m simulator`: the pybullet world on the bus (Gazebo plus the original item manager
-and sensors). It owns sim time: it steps at a fixed dt, publishes the clock every step, and
-never runs past what the live paced participants allow (see simulator.pacing). It exits 0 once
-sim time reaches --duration, after publishing the final item log, holders and truth.
+and sensors). It owns sim time: it steps at a fixed dt, publishes the clock at the stamps the
+paced participants sleep until, and never runs past what the live paced participants allow
+(see simulator.pacing). It exits 0 once sim time reaches --duration, after publishing the
+final item log, holders and truth.
 """
 
 from __future__ import annotations
@@ -49,7 +50,7 @@ from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_from_args
 from simulator.detection import detect_items
 from simulator.engine import SimConfig, Simulation
 from simulator.items import COLOUR_ORDER
-from simulator.pacing import PaceGate, WallPacer, participant_name
+from simulator.pacing import ClockSchedule, PaceGate, WallPacer, participant_name
 
 PROCESS = "simulator"
 log = logging.getLogger("auro.simulator")
@@ -62,6 +63,7 @@ WAIT_POLL = 0.02  # [wall s] re-check period while the pace gate holds the clock
 STARTUP_SYNC_TIMEOUT = 5.0  # [wall s] to learn which paced participants are already up
 WATCH_PERIOD = 0.02  # [wall s] between checks that the router is still there
 REJOIN_TIMEOUT = 5.0  # [wall s] to wait for paced participants to rejoin a restarted router
+CLOCK_HEARTBEAT = 0.1  # [sim s] the longest gap between clock samples when nobody awaits one
 ITEM_LOG_HISTORY_MAX = 100_000  # item logs kept for late / reconnecting loggers (10 Hz: ~2.8 h)
 
 
@@ -423,9 +425,13 @@ async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Eve
     live: list[str] = []
     live_dirty = True  # recompute `live` only when a liveliness token came or went
 
-    def on_token(_key: str, _alive: bool) -> None:
+    schedule = ClockSchedule(heartbeat=CLOCK_HEARTBEAT)
+
+    def on_token(_key: str, alive: bool) -> None:
         nonlocal live_dirty
         live_dirty = True
+        if alive:
+            schedule.joined()
         wake.set()
 
     pace_alive.listeners.append(on_token)
@@ -473,6 +479,12 @@ async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Eve
     out.item_state()
     publish_due()
     out.clock()
+    schedule.published(sim.time)
+
+    def clock_if_due() -> None:
+        if schedule.due(sim.time, live, acks):
+            out.clock()
+            schedule.published(sim.time)
 
     end_step = round(settings.duration / settings.dt)
     wall_start = time.monotonic()
@@ -521,6 +533,9 @@ async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Eve
         if live_dirty:
             live_dirty = False
             live = [participant_name(k) for k in pace_alive.tokens]
+        # An ack for a stamp already reached (the lag let the world run ahead), or a newcomer
+        # waiting for its first sample: publish the present time before holding for them.
+        clock_if_due()
         decision = gate.decide(target, live, acks, now_wall)
         for name in decision.skipped:
             log.warning("paced participant %s stalled for %.1f s at sim %.2f s; skipping it until it acks", name,
@@ -550,7 +565,7 @@ async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Eve
         if sim.rules_checked:
             out.item_state()
         publish_due()
-        out.clock()
+        clock_if_due()
         await asyncio.sleep(0)  # hand the loop to incoming commands and acks
     inbox.close()
     wall = time.monotonic() - wall_start
@@ -560,6 +575,8 @@ async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Eve
     out.item_state()
     out.truth()
     out.mission()
+    if schedule.last < sim.time:
+        out.clock()
     log.info(
         "mission over at sim %.2f s after %.1f s wall (x%.1f), score %d",
         sim.time, wall, sim.time / wall if wall > 0 else math.inf, sim.rules.score,

@@ -1,11 +1,16 @@
 """The controller's bus plumbing: inputs into snapshots, a strategy's actions onto the bus.
 
-Each 100 Hz tick of sim time (a paced Clock participant, so the simulator waits for it) builds a
-Snapshot of the newest detections, pose and item holders plus the events completed since the
-last tick, steps the strategy, and carries out its actions. Queries and goal requests are
-awaited within the tick: they take milliseconds, and because the controller has not yet acked the
-next tick the simulator cannot run ahead meanwhile, which keeps `--speed max` equivalent to real
-time. A query that fails becomes an error event for the strategy to retry or fall back on.
+The strategy steps at 100 Hz of sim time (a tick every `period`), and each tick's Snapshot holds
+the newest detections, pose, item holders and declared extras *stamped at or before that tick*,
+plus the events completed since the previous tick. The loop does not wake for every tick: it is a
+paced Clock participant that sleeps until the next multiple of `wake_period` (the navigation's
+20 Hz), then runs every tick due up to the present sim time in order. Inputs are chosen by their
+stamps, not by when they arrived, so a tick decides exactly as a loop woken at its own stamp
+would, and the simulator publishes (and every process receives) one clock sample per wake-up
+instead of one per tick. Queries and goal requests are awaited within their tick: they take
+milliseconds, and because the controller has not yet acked its next wake-up the simulator cannot
+run ahead meanwhile. A query that fails becomes an error event for the strategy to retry or fall
+back on.
 """
 
 from __future__ import annotations
@@ -13,13 +18,16 @@ from __future__ import annotations
 import asyncio
 import logging
 import uuid
+from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Generic, TypeVar
 
 from pydantic import BaseModel
 
 from bus_schema import keys
-from bus_schema.bus import Bus, Latest, QueryError, QueryTimeout
-from bus_schema.clock import Clock
+from bus_schema.bus import Bus, Inbox, Latest, QueryError, QueryTimeout
+from bus_schema.clock import Clock, grid_at_or_after
 from bus_schema.messages import (
     FsmState,
     ItemAssessmentReply,
@@ -52,13 +60,71 @@ from services.nav_client import TERMINAL, NavClient
 
 log = logging.getLogger("auro.controller")
 
+M = TypeVar("M", bound=BaseModel)
+
+HISTORY = 64  # messages kept per key for ticks that run after newer ones arrived
+MAX_BACKLOG = 0.5  # [sim s] a wake-up further behind than this runs one tick at the present
+
+
+class StampedHistory(Generic[M]):
+    """The recent messages of one (possibly wildcard) subscription, per key, by stamp: a tick
+    at sim time t reads the newest message stamped at or before t, whatever arrived since."""
+
+    def __init__(self, sub: Latest[M]) -> None:
+        self._by_key: dict[str, deque[M]] = {}
+        for key, env in sub.by_key().items():
+            self._on(key, env.msg)
+        sub.on_update.append(lambda env: self._on(env.key, env.msg))
+
+    def _on(self, key: str, msg: M) -> None:
+        queue = self._by_key.get(key)
+        if queue is None:
+            queue = self._by_key[key] = deque(maxlen=HISTORY)
+        stamp = _stamp_of(msg)
+        if queue and stamp < _stamp_of(queue[-1]):
+            return  # an older sample after a newer one (a restarted publisher's late sample)
+        queue.append(msg)
+
+    def at(self, t: float, key: str | None = None) -> M | None:
+        """The newest message stamped at or before `t` [s] (on `key`, or on any key)."""
+        if key is not None:
+            queue = self._by_key.get(key)
+            return _newest_until(queue, t) if queue else None
+        best: M | None = None
+        for queue in self._by_key.values():
+            msg = _newest_until(queue, t)
+            if msg is not None and (best is None or _stamp_of(msg) >= _stamp_of(best)):
+                best = msg
+        return best
+
+    def by_key_at(self, t: float) -> dict[str, M]:
+        out: dict[str, M] = {}
+        for key, queue in self._by_key.items():
+            msg = _newest_until(queue, t)
+            if msg is not None:
+                out[key] = msg
+        return out
+
+
+def _stamp_of(msg: BaseModel) -> float:
+    stamp = getattr(msg, "stamp", None)
+    return float(stamp) if isinstance(stamp, (int, float)) else -1.0
+
+
+def _newest_until(queue: deque[M], t: float) -> M | None:
+    for msg in reversed(queue):
+        if _stamp_of(msg) <= t + 1e-9:
+            return msg
+    return None
+
 
 @dataclass(frozen=True)
 class ControllerSettings:
     """robot / robots: id and fleet size; strategy: registered name; return_time: sim time [s]
     after which robots go home; nav_timeout: cancel a goal after [s]; period: FSM step [s];
     query_timeout / goal_timeout: wall time [s] to wait for a service / navigator answer;
-    state_period: FsmState heartbeat [s]."""
+    state_period: FsmState heartbeat [s]; wake_period: the loop wakes at multiples of this [s]
+    and runs the ticks due since (one wake-up per navigation tick)."""
 
     robot: str
     robots: int = 1
@@ -69,6 +135,7 @@ class ControllerSettings:
     query_timeout: float = 1.0
     goal_timeout: float = 2.0
     state_period: float = 1.0
+    wake_period: float = 0.05
 
     @property
     def process(self) -> str:
@@ -90,10 +157,13 @@ class Controller:
         self.settings = settings
         robot = settings.robot
         self.clock = Clock(bus, participant=settings.process)
-        self.items = bus.latest(keys.items(robot), ItemList)
-        self.pose = bus.latest(keys.pose(robot), RobotPose)
-        self.holders = bus.latest(keys.ITEM_HOLDERS, ItemHolders)
-        self.nav = NavClient(bus, robot, goal_timeout=settings.goal_timeout)
+        # Inputs are read only at ticks: they wait in one inbox (no wake-up per sample) that
+        # each tick drains first.
+        self.inbox_raw = Inbox()
+        self.items = StampedHistory(bus.latest(keys.items(robot), ItemList, inbox=self.inbox_raw))
+        self.pose = StampedHistory(bus.latest(keys.pose(robot), RobotPose, inbox=self.inbox_raw))
+        self.holders = StampedHistory(bus.latest(keys.ITEM_HOLDERS, ItemHolders, inbox=self.inbox_raw))
+        self.nav = NavClient(bus, robot, goal_timeout=settings.goal_timeout, inbox=self.inbox_raw)
         if strategy is None:
             ctx = StrategyContext(
                 robot,
@@ -104,13 +174,15 @@ class Controller:
             )
             strategy = load_strategy(settings.strategy)(ctx)
         self.strategy = strategy
-        self.extras: dict[str, Latest[BaseModel]] = {
-            name: bus.latest(key, msg_type) for name, (key, msg_type) in type(strategy).extra_inputs.items()
+        self.extras: dict[str, StampedHistory[BaseModel]] = {
+            name: StampedHistory(bus.latest(key, msg_type, inbox=self.inbox_raw))
+            for name, (key, msg_type) in type(strategy).extra_inputs.items()
         }
         self.goal_id: str | None = None  # the newest goal sent, for its feedback
         self.inbox: list[Event] = []
         self.goals_sent = 0
         self.transitions = 0
+        self._next_heartbeat = 0.0
 
     def _publish_state(self, now: float, previous: str | None = None, reason: str = "", state: str | None = None) -> None:
         self.bus.publish(
@@ -126,18 +198,20 @@ class Controller:
         )
 
     def snapshot(self, now: float) -> Snapshot:
-        for status in self.nav.poll():
+        """The inputs of the tick at sim time `now` [s]: the newest of each stamped at or before it."""
+        self.inbox_raw.drain()
+        for status in self.nav.poll(until=now):
             if status.state in TERMINAL:
                 self.inbox.append(NavResult(status.goal_id, status.state, status.reason, status.detail))
         events, self.inbox = tuple(self.inbox), []
         return Snapshot(
             now=now,
-            pose=self.pose.value,
-            items=self.items.value,
-            holding=holding_of(self.holders.value, self.settings.robot),
-            feedback=self.nav.feedback(self.goal_id) if self.goal_id else None,
+            pose=self.pose.at(now),
+            items=self.items.at(now),
+            holding=holding_of(self.holders.at(now), self.settings.robot),
+            feedback=self.nav.feedback(self.goal_id, until=now) if self.goal_id else None,
             events=events,
-            extras={name: {k: env.msg for k, env in sub.by_key().items()} for name, sub in self.extras.items()},
+            extras={name: sub.by_key_at(now) for name, sub in self.extras.items()},
         )
 
     async def execute(self, now: float, action: Action) -> None:
@@ -185,17 +259,28 @@ class Controller:
             case Publish(key=key, message=message):
                 self.bus.publish(key, message)
 
-    async def run(self, stop: asyncio.Event) -> None:
+    async def tick(self, now: float) -> None:
+        """One step of the strategy at sim time `now` [s], its actions carried out."""
+        for action in self.strategy.step(self.snapshot(now)):
+            await self.execute(now, action)
+        if now >= self._next_heartbeat:
+            self._publish_state(now)
+            self._next_heartbeat = now + self.settings.state_period
+
+    async def run(self, stop: asyncio.Event, on_tick: Callable[[float], None] | None = None) -> None:
         s = self.settings
         start = await self.clock.wait_started()
         log.info("%s running strategy %s from sim time %.2f s", s.process, self.strategy.name, start)
         self._publish_state(start, reason="started")
-        next_heartbeat = start + s.state_period
-        async for now in self.clock.every(s.period):
-            if stop.is_set():
-                break
-            for action in self.strategy.step(self.snapshot(now)):
-                await self.execute(now, action)
-            if now >= next_heartbeat:
-                self._publish_state(now)
-                next_heartbeat = now + s.state_period
+        self._next_heartbeat = start + s.state_period
+        tick = start
+        while not stop.is_set():
+            now = self.clock.now
+            if now - tick > MAX_BACKLOG:  # the clock jumped (a stall was skipped): no replay
+                tick = now
+            while tick <= now + 1e-9 and not stop.is_set():
+                await self.tick(tick)
+                if on_tick is not None:
+                    on_tick(tick)
+                tick = round(tick + s.period, 9)
+            await self.clock.sleep_until(grid_at_or_after(tick, s.wake_period))

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from bus_schema import keys, world
-from bus_schema.bus import Bus, Envelope
+from bus_schema.bus import Bus, Envelope, Inbox
 from bus_schema.clock import Clock
 from bus_schema.messages import (
     EStop,
@@ -103,6 +103,9 @@ class NavPlannerService:
         grid = world.occupancy_grid(settings.with_obstacles)
         self.nav = Navigator(Costmap(grid), Costmap(grid))
         self.tracker = PoseTracker()
+        # Odometry, poses, scans and the e-stop are used at the 20 Hz ticks and by goal requests
+        # only: they wait in an inbox (no wake-up per sample) drained first, in arrival order.
+        self.inbox = Inbox()
         self.robot = settings.robot
         self._scan: LaserScan | None = None
         self._scan_stamp = -math.inf  # newest scan's stamp [s]
@@ -126,6 +129,7 @@ class NavPlannerService:
         self._estop = env.msg.engaged
 
     def on_goal(self, goal: NavGoal) -> NavGoalResponse:
+        self.inbox.drain()
         spec = GoalSpec(
             goal.goal_id, goal.x, goal.y, goal.yaw, goal.xy_tolerance, goal.yaw_tolerance, goal.time_limit,
             tuple((k.x, k.y, k.radius) for k in goal.keep_out),
@@ -224,10 +228,11 @@ class NavPlannerService:
 async def run_nav_planner(bus: Bus, settings: NavSettings, stop: asyncio.Event) -> None:
     clock = Clock(bus, participant=f"nav_planner-{settings.robot}")
     service = NavPlannerService(bus, settings, clock)
-    bus.latest(keys.odom(settings.robot), Odometry).on_update.append(service.tracker.on_odom)
-    bus.latest(keys.pose(settings.robot), RobotPose).on_update.append(service.tracker.on_pose)
-    bus.latest(keys.scan(settings.robot), LaserScan).on_update.append(service.on_scan)
-    bus.latest(keys.ESTOP, EStop).on_update.append(service.on_estop)
+    inbox = service.inbox
+    bus.latest(keys.odom(settings.robot), Odometry, inbox=inbox).on_update.append(service.tracker.on_odom)
+    bus.latest(keys.pose(settings.robot), RobotPose, inbox=inbox).on_update.append(service.tracker.on_pose)
+    bus.latest(keys.scan(settings.robot), LaserScan, inbox=inbox).on_update.append(service.on_scan)
+    bus.latest(keys.ESTOP, EStop, inbox=inbox).on_update.append(service.on_estop)
     bus.serve(keys.nav_goal(settings.robot), NavGoal, service.on_goal)
     bus.serve(keys.nav_cancel(settings.robot), NavCancel, service.on_cancel)
     log.info("nav planner up for %s (obstacles %s); waiting for the clock", settings.robot, settings.with_obstacles)
@@ -235,6 +240,7 @@ async def run_nav_planner(bus: Bus, settings: NavSettings, stop: asyncio.Event) 
     async for now in clock.every(CONTROL_PERIOD):
         if stop.is_set():
             break
+        inbox.drain()
         service.tick(now)
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import logging
 import sys
 from pathlib import Path
@@ -15,6 +16,7 @@ from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_from_args
 from services.recorder.recorder import Recorder, RecorderSettings
 
 PROCESS = "recorder"
+DRAIN_PERIOD = 0.05  # [wall s] between drains of the recorder's inbox
 log = logging.getLogger("auro.recorder")
 
 
@@ -24,8 +26,12 @@ async def record(bus: Bus, settings: RecorderSettings, stop: asyncio.Event) -> N
     try:
         recorder.start()
         log.info("recording to %s", recorder.path)
-        await stop.wait()
+        while not stop.is_set():
+            recorder.inbox.drain()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(stop.wait(), DRAIN_PERIOD)
     finally:
+        recorder.inbox.drain()
         recorder.close()
         log.info("closed %s (%s)", recorder.path, ", ".join(f"{k}: {v}" for k, v in sorted(recorder.logged.items())))
 

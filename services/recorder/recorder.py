@@ -32,7 +32,7 @@ import rerun as rr
 from pydantic import BaseModel
 
 from bus_schema import keys, world
-from bus_schema.bus import Bus, Envelope, RateLimitedLog
+from bus_schema.bus import Bus, Envelope, Inbox, RateLimitedLog
 from bus_schema.messages import (
     CameraFrame,
     Colour,
@@ -91,6 +91,8 @@ class Recorder:
 
     def __init__(self, bus: Bus, settings: RecorderSettings) -> None:
         self.bus = bus
+        # Samples wait here until `drain` (a few times a second of wall time), not one wake-up each.
+        self.inbox = Inbox()
         self.settings = settings
         self.path = settings.out / RECORDING
         self.parts: list[Path] = []
@@ -172,7 +174,7 @@ class Recorder:
 
     def subscribe(self, rel: str, message_type: type[M], handler: Callable[[str, M], None]) -> None:
         """Feed every message on `rel` to `handler(key, msg)`; a failing handler is logged, not fatal."""
-        sub = self.bus.latest(rel, message_type)
+        sub = self.bus.latest(rel, message_type, inbox=self.inbox)
 
         def callback(env: Envelope[M]) -> None:
             try:
@@ -188,7 +190,8 @@ class Recorder:
         self.subscribe(keys.SIM_TRUTH, SimTruth, self.on_truth)
         self.subscribe(keys.ALL_PLANS, NavPlan, self.on_plan)
         self.subscribe(keys.ALL_SCANS, LaserScan, self.on_scan)
-        self.subscribe(keys.ALL_ITEMS, ItemList, self.on_items)
+        for robot in world.robot_ids(self.settings.robots):  # not `*/items`: that matches world/items too
+            self.subscribe(keys.items(robot), ItemList, self.on_items)
         self.subscribe(keys.ALL_CAMERAS, CameraFrame, self.on_camera)
         self.subscribe(keys.ALL_STATES, FsmState, self.on_state)
         self.subscribe(keys.ITEM_LOG, ItemLog, self.on_item_log)

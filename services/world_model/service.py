@@ -18,7 +18,7 @@ import math
 from dataclasses import dataclass
 
 from bus_schema import keys, world
-from bus_schema.bus import Bus, Envelope
+from bus_schema.bus import Bus, Envelope, Inbox
 from bus_schema.clock import Clock
 from bus_schema.messages import (
     Colour,
@@ -151,11 +151,14 @@ async def run_world_model(bus: Bus, settings: WorldModelSettings, stop: asyncio.
         await stop.wait()
         return
     service = WorldModelService(bus, settings)
-    detections = {r: bus.reliable(keys.items(r), ItemList, maxsize=64) for r in service.robots}
+    # Every input is used at the 10 Hz ticks only: it waits in one inbox (no wake-up per sample)
+    # that each tick drains first, in arrival order.
+    inbox = Inbox()
+    detections = {r: bus.reliable(keys.items(r), ItemList, maxsize=64, inbox=inbox) for r in service.robots}
     for r in service.robots:
-        bus.latest(keys.pose(r), RobotPose).on_update.append(lambda env, r=r: service.on_pose(r, env))  # type: ignore[misc]
-    holders = bus.reliable(keys.ITEM_HOLDERS, ItemHolders, maxsize=256)
-    fleet = bus.reliable(keys.ALL_FLEET_STATES, FleetState, maxsize=256)
+        bus.latest(keys.pose(r), RobotPose, inbox=inbox).on_update.append(lambda env, r=r: service.on_pose(r, env))  # type: ignore[misc]
+    holders = bus.reliable(keys.ITEM_HOLDERS, ItemHolders, maxsize=256, inbox=inbox)
+    fleet = bus.reliable(keys.ALL_FLEET_STATES, FleetState, maxsize=256, inbox=inbox)
     clock = Clock(bus, participant="world_model")
     log.info("world model up for %d robot(s); waiting for the clock", settings.robots)
     await clock.wait_started()
@@ -164,6 +167,7 @@ async def run_world_model(bus: Bus, settings: WorldModelSettings, stop: asyncio.
     async for now in clock.every(PERIOD):
         if stop.is_set():
             break
+        inbox.drain()
         while (env := holders.get_nowait()) is not None:
             service.on_holders(env.msg)
         for r, sub in detections.items():
