@@ -11,8 +11,9 @@ wake-up of the loop), so the bus keeps that cost down two ways: subscriber callb
 zenoh thread that received the sample (no Python thread per subscription, and samples of one
 session reach the loop in arrival order), and samples that arrive while the loop has not yet
 run the previous hand-over join it instead of waking the loop again. A loop that reads its
-inputs only at its own ticks goes further: its subscriptions share an `Inbox`, which collects
-samples without waking the loop at all, and the loop drains it when it ticks.
+inputs only at its own ticks goes further: its subscriptions share an `Inbox`, whose samples
+wait in zenoh's own channels (no Python on zenoh's thread, no wake-up of the loop), and the loop
+drains it when it ticks.
 """
 
 from __future__ import annotations
@@ -98,33 +99,40 @@ def _direct(callback: Callable[[Any], None], drop: Callable[[], None] | None = N
 
 
 class Inbox:
-    """Samples of several subscriptions, collected on zenoh's thread without waking the loop.
+    """Subscriptions whose samples wait in zenoh's own channels until the loop drains them.
 
-    `drain()`, called by the loop at its own pace (a control tick), decodes and dispatches them
-    to their subscriptions in arrival order, exactly as they would have been dispatched one by
-    one. Until then a subscription of the inbox shows the samples drained so far.
+    A subscription of an inbox has no Python callback at all: zenoh keeps its samples in a
+    ring channel (the oldest dropped past `capacity`) without taking the GIL or waking the loop.
+    `drain()`, called by the loop at its own pace (a control tick), decodes and dispatches them:
+    subscription by subscription in the order they were declared, each in arrival order. Until
+    then a subscription of the inbox shows the samples drained so far.
     """
 
     def __init__(self) -> None:
-        self._raw: deque[tuple[Callable[[str, bytes], None], str, bytes]] = deque()
+        self._subs: list[_Subscription[Any]] = []
         self.drained = 0
 
-    def _put(self, on_payload: Callable[[str, bytes], None], key: str, payload: bytes) -> None:
-        self._raw.append((on_payload, key, payload))  # zenoh thread: deque.append is atomic
-
-    def __len__(self) -> int:
-        return len(self._raw)
+    def _add(self, sub: _Subscription[Any]) -> None:
+        self._subs.append(sub)
 
     def drain(self) -> int:
-        """Dispatch every sample collected so far; returns how many."""
+        """Dispatch every sample received so far; returns how many."""
         n = 0
-        raw = self._raw
-        while raw:
-            on_payload, key, payload = raw.popleft()
-            on_payload(key, payload)
-            n += 1
+        for sub in self._subs:
+            zsub = sub._zsub
+            if zsub is None:
+                continue
+            try:
+                while (sample := zsub.try_recv()) is not None:
+                    sub._on_payload(str(sample.key_expr), sample.payload.to_bytes())
+                    n += 1
+            except zenoh.ZError:  # undeclared meanwhile (the bus is closing)
+                continue
         self.drained += n
         return n
+
+
+INBOX_CAPACITY = 256  # samples a `latest` subscription of an inbox keeps between two drains
 
 
 class _Subscription(Generic[M]):
@@ -135,6 +143,9 @@ class _Subscription(Generic[M]):
         self.received = 0
         self.rejected = 0
         self._zsub: Any = None
+
+    def _on_payload(self, key: str, payload: bytes) -> None:
+        raise NotImplementedError
 
     def _accept(self, key: str, payload: bytes) -> Envelope[M] | None:
         try:
@@ -372,17 +383,13 @@ class Bus:
             on_payload, key, payload = pending.popleft()
             on_payload(key, payload)
 
-    def _hand_over(self, on_payload: Callable[[str, bytes], None], inbox: Inbox | None = None) -> Any:
+    def _hand_over(self, on_payload: Callable[[str, bytes], None]) -> Any:
         loop = self.loop
         pending = self._pending
 
         def callback(sample: zenoh.Sample) -> None:
             # zenoh thread: copy out and hand over, nothing more (the loop may be closing).
-            item = (on_payload, str(sample.key_expr), sample.payload.to_bytes())
-            if inbox is not None:
-                inbox._put(*item)
-                return
-            pending.append(item)
+            pending.append((on_payload, str(sample.key_expr), sample.payload.to_bytes()))
             # `_scheduled` is True only while a dispatch is scheduled and has not started (it
             # clears the flag first), so that dispatch will see this sample: no wake-up needed.
             if not self._scheduled:
@@ -398,7 +405,11 @@ class Bus:
         """The newest message per key on `rel`. With an `inbox`, samples wait there (no loop
         wake-up) until the owner drains it; `next()` then only returns after a drain."""
         sub = Latest(self, rel, message_type)
-        sub._zsub = self.session.declare_subscriber(self.key(rel), self._hand_over(sub._on_payload, inbox))
+        if inbox is None:
+            sub._zsub = self.session.declare_subscriber(self.key(rel), self._hand_over(sub._on_payload))
+        else:
+            sub._zsub = self.session.declare_subscriber(self.key(rel), zenoh.handlers.RingChannel(INBOX_CAPACITY))
+            inbox._add(sub)
         self._declared.append(sub)
         return sub
 
@@ -410,17 +421,20 @@ class Bus:
         `publish_kept` publisher, and recovers samples missed while the router was away. With an
         `inbox`, samples reach the queue when the owner drains the inbox."""
         sub = Reliable(self, rel, message_type, maxsize)
+        handler = self._hand_over(sub._on_payload) if inbox is None else zenoh.handlers.RingChannel(maxsize)
         if history > 0:
             sub._zsub = zenoh.ext.declare_advanced_subscriber(
                 self.session,
                 self.key(rel),
-                self._hand_over(sub._on_payload, inbox),
+                handler,
                 history=zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=history),
                 recovery=zenoh.ext.RecoveryConfig(periodic_queries=None, heartbeat=True),
                 subscriber_detection=True,
             )
         else:
-            sub._zsub = self.session.declare_subscriber(self.key(rel), self._hand_over(sub._on_payload, inbox))
+            sub._zsub = self.session.declare_subscriber(self.key(rel), handler)
+        if inbox is not None:
+            inbox._add(sub)
         self._declared.append(sub)
         return sub
 

@@ -104,7 +104,8 @@ class NavPlannerService:
         self.nav = Navigator(Costmap(grid), Costmap(grid))
         self.tracker = PoseTracker()
         # Odometry, poses, scans and the e-stop are used at the 20 Hz ticks and by goal requests
-        # only: they wait in an inbox (no wake-up per sample) drained first, in arrival order.
+        # only: they wait in an inbox (no wake-up per sample) drained first, odometry before
+        # poses (a pose finds the odometry of its stamp).
         self.inbox = Inbox()
         self.robot = settings.robot
         self._scan: LaserScan | None = None
