@@ -16,6 +16,7 @@ import numpy.typing as npt
 import pybullet as pb
 
 from bus_schema import world
+from simulator.render import FULL, Rect, RenderStats, window_projection, windowed_image
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -82,6 +83,7 @@ class Arena:
         self._projection = pb.computeProjectionMatrixFOV(
             math.degrees(vfov), world.CAMERA_WIDTH / world.CAMERA_HEIGHT, NEAR, FAR, physicsClientId=c
         )
+        self._scene: Arena | None = None  # what can hide an item, for windowed renders (_item_scene)
         angles = np.arange(world.LIDAR_SAMPLES) * (2.0 * math.pi / world.LIDAR_SAMPLES)
         self._lidar_angles = angles
 
@@ -90,6 +92,9 @@ class Arena:
         return int(pb.createMultiBody(0.0, -1, vis, list(centre), physicsClientId=self.client))
 
     def close(self) -> None:
+        if self._scene is not None:
+            self._scene.close()
+            self._scene = None
         if self.client >= 0:
             pb.disconnect(physicsClientId=self.client)
             self.client = -1
@@ -170,17 +175,19 @@ class Arena:
         c, s = math.cos(yaw), math.sin(yaw)
         return (x + c * cx - s * cy, y + s * cx + c * cy, cz, yaw)
 
-    def render(self, pose: tuple[float, float, float]) -> npt.NDArray[np.uint8]:
-        """The robot camera's RGB image (480 x 640 x 3, row 0 at the top)."""
+    def render(self, pose: tuple[float, float, float], rect: Rect = FULL) -> npt.NDArray[np.uint8]:
+        """The robot camera's RGB image (480 x 640 x 3, row 0 at the top), or the `rect` part of
+        it: the same pixels, rendered through an off-centre frustum over that rectangle."""
         ex, ey, ez, yaw = self.camera_pose(pose)
         view = pb.computeViewMatrix(
             (ex, ey, ez), (ex + math.cos(yaw), ey + math.sin(yaw), ez), (0.0, 0.0, 1.0), physicsClientId=self.client
         )
+        projection = self._projection if rect == FULL else window_projection(self._projection, rect)
         _, _, rgba, _, _ = pb.getCameraImage(
-            world.CAMERA_WIDTH,
-            world.CAMERA_HEIGHT,
+            rect.width,
+            rect.height,
             view,
-            self._projection,
+            projection,
             lightDirection=(0.4, 0.3, 1.0),
             shadow=0,
             lightAmbientCoeff=0.6,
@@ -190,5 +197,54 @@ class Arena:
             flags=pb.ER_NO_SEGMENTATION_MASK,
             physicsClientId=self.client,
         )
-        image = np.asarray(rgba, dtype=np.uint8).reshape(world.CAMERA_HEIGHT, world.CAMERA_WIDTH, 4)
+        image = np.asarray(rgba, dtype=np.uint8).reshape(rect.height, rect.width, 4)
         return np.ascontiguousarray(image[:, :, :3])
+
+    def item_centres(self) -> FloatArray:
+        """World centres (N x 3) [m] of the item spheres above the floor, as pybullet holds them."""
+        centres = [pb.getBasePositionAndOrientation(body, physicsClientId=self.client)[0] for body in self.item_bodies.values()]
+        out = np.array(centres, dtype=np.float64).reshape(-1, 3)
+        return out[out[:, 2] > HIDDEN_Z / 2]
+
+    def _item_scene(self) -> Arena:
+        """A second client holding only the bodies that can be in front of an item as seen from
+        a camera in the arena: obstacles, robots and the items, in this client's order. The
+        floor, home patch and walls never are (the camera is above the floor and every item; the
+        items lie inside the walls' convex interior, and a camera pushed into a wall looks out
+        of it), so rendering without them leaves every item pixel as it is and saves their
+        costly fill. Robot and item poses are copied over on every use."""
+        if self._scene is None:
+            scene = Arena(len(self.robot_ids), self.with_obstacles)
+            c = scene.client
+            keep = set(scene.robot_ids)
+            keep.update(
+                i
+                for i, s in zip(scene.static_ids, world.static_shapes(self.with_obstacles), strict=True)
+                if s not in world.walls()
+            )
+            for uid in [pb.getBodyUniqueId(n, physicsClientId=c) for n in range(pb.getNumBodies(physicsClientId=c))]:
+                if uid not in keep:
+                    pb.removeBody(uid, physicsClientId=c)
+            scene.static_ids = [i for i in scene.static_ids if i in keep]
+            self._scene = scene
+        scene = self._scene
+        for item_id, colour in self._item_colour.items():
+            if item_id not in scene.item_bodies:
+                scene.add_item(item_id, colour)
+        for mine, theirs in (
+            *zip(self.robot_ids, scene.robot_ids, strict=True),
+            *((self.item_bodies[k], b) for k, b in scene.item_bodies.items()),
+        ):
+            pos, orn = pb.getBasePositionAndOrientation(mine, physicsClientId=self.client)
+            pb.resetBasePositionAndOrientation(theirs, pos, orn, physicsClientId=scene.client)
+        return scene
+
+    def render_items(self, pose: tuple[float, float, float], stats: RenderStats | None = None) -> npt.NDArray[np.uint8] | None:
+        """An image on which `detection.detect_items` finds what it finds on `render(pose)`, for
+        a fraction of the cost: None when no item can be in view; else the windows around the
+        items (or, where windows do not pay, the whole frame) rendered from the item scene
+        (`_item_scene`: same item pixels, no floor or walls) on a floor-grey canvas."""
+        scene = self._item_scene()
+        return windowed_image(
+            self.camera_pose(pose), self.item_centres(), world.ITEM_DIAMETER / 2, lambda rect: scene.render(pose, rect), stats
+        )

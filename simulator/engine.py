@@ -24,6 +24,7 @@ from simulator import detection
 from simulator.arena import Arena
 from simulator.items import ItemEvent, ItemRules
 from simulator.kinematics import Pose, WheelOdometry, clamp_command, integrate, relative
+from simulator.render import RenderStats
 
 log = logging.getLogger("auro.simulator.engine")
 
@@ -59,6 +60,7 @@ class SimConfig:
     dt: float = 0.01  # physics step [sim s]
     odom_noise: float = 0.0
     camera: str = "fast"  # "fast" or "render"
+    render_windows: bool = True  # render mode: render only windows around items (same detections)
 
 
 @dataclass
@@ -67,6 +69,7 @@ class Simulation:
     steps: int = 0
     estop: bool = False
     events: list[ItemEvent] = field(default_factory=list)
+    render_stats: RenderStats = field(default_factory=RenderStats)  # render-mode frames by outcome
 
     def __post_init__(self) -> None:
         cfg = self.config
@@ -93,6 +96,14 @@ class Simulation:
         return round(self.steps * self.config.dt, 9)
 
     def close(self) -> None:
+        stats = self.render_stats
+        if stats.frames:
+            log.info(
+                "windowed camera: %d frames, %.1f %% skipped, %.1f %% windowed (%.2f windows each), %.1f %% full, "
+                "%d fallbacks; %.1f %% of the full frames' pixels rendered",
+                stats.frames, 100 * stats.skipped / stats.frames, 100 * stats.windowed / stats.frames,
+                stats.windows / max(1, stats.windowed), 100 * stats.full / stats.frames, stats.fallback, 100 * stats.pixel_share,
+            )  # fmt: skip
         self.arena.close()
 
     def robot(self, robot_id: str) -> RobotState:
@@ -224,12 +235,21 @@ class Simulation:
         """Touching something: its last step was cut short or its clearance is under TOUCH."""
         return self.robot(robot_id).blocked or clearance <= TOUCH
 
-    def detect(self, robot_id: str) -> list[detection.Detection]:
-        """Camera detections of `robot_id` in the configured mode."""
-        pose = self.robot(robot_id).pose
+    def detect(self, robot_id: str, windows: bool | None = None) -> list[detection.Detection]:
+        """Camera detections of `robot_id` in the configured mode. In render mode the detector
+        runs on the full frame, or with `windows` (default: the config's `render_windows`) on an
+        image rendered only around the items, which gives the same detections for less."""
         if self.config.camera == "render":
-            return detection.detect_items(self.arena.render(pose))
+            if self.config.render_windows if windows is None else windows:
+                return self.detect_windowed(robot_id)
+            return detection.detect_items(self.render(robot_id))
         return self.detect_fast(robot_id)
+
+    def detect_windowed(self, robot_id: str) -> list[detection.Detection]:
+        """`detection.detect_items` on the camera image rendered only where items can be
+        (`Arena.render_items`); nothing is rendered when no item can be in view."""
+        image = self.arena.render_items(self.robot(robot_id).pose, self.render_stats)
+        return [] if image is None else detection.detect_items(image)
 
     def detect_fast(self, robot_id: str) -> list[detection.Detection]:
         """Analytic projection of the item spheres, clipped where ray tests find them occluded."""

@@ -83,6 +83,7 @@ class Settings:
     await_participants: int
     await_timeout: float  # [wall s]
     dt: float = 0.01  # [sim s]
+    full_frame_render: bool = False  # render mode: render whole frames, not just windows around items
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -98,6 +99,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--lag", type=float, default=0.05, help="how far sim time may run past a paced participant [s]")
     parser.add_argument("--stall-timeout", type=float, default=2.0, help="skip a participant blocked this long [wall s]")
     parser.add_argument("--publish-frames", action="store_true", help="render mode: publish JPEG camera frames")
+    parser.add_argument(
+        "--full-frame-render", action="store_true", help="render mode: render whole frames, not just windows around items"
+    )
     parser.add_argument(
         "--await-participants", type=int, default=0, help="hold sim time at 0 until this many paced participants are live"
     )
@@ -164,6 +168,7 @@ def parse_settings(parser: argparse.ArgumentParser, args: argparse.Namespace) ->
         publish_frames=args.publish_frames,
         await_participants=args.await_participants,
         await_timeout=args.await_timeout,
+        full_frame_render=args.full_frame_render,
     )
 
 
@@ -232,9 +237,10 @@ class Publisher:
         stamp = self.sim.time
         for rid in self.sim.robot_ids:
             if self.settings.camera == "render":
-                image = self.sim.render(rid)
-                found = detect_items(image)
-                if self.settings.publish_frames:
+                # Published frames need the whole image; otherwise windows give the same detections.
+                image = self.sim.render(rid) if self.settings.publish_frames else None
+                found = detect_items(image) if image is not None else self.sim.detect(rid, not self.settings.full_frame_render)
+                if image is not None:
                     ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 80])
                     if ok:
                         self.bus.publish(
