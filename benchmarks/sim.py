@@ -1,4 +1,5 @@
 """Simulator cost: wall seconds per simulated second for 1-3 robots in each camera mode, the
+render camera's cost per frame with and without windows (and how often it renders nothing), the
 real-time factor the `python -m simulator` process reaches alone (no paced participants), and
 whether --speed max and --speed 1 end in the same state for a deterministic paced driver.
 
@@ -26,6 +27,7 @@ from bus_schema.clock import Clock
 from bus_schema.codec import encode
 from bus_schema.messages import SimTruth, Twist
 from bus_schema.zconfig import ZenohSettings
+from simulator.detection import detect_items
 from simulator.engine import SimConfig, Simulation
 from simulator.service import Publisher, Settings
 
@@ -45,11 +47,12 @@ class EncodingBus:
         self.publish(rel, message)
 
 
-def engine_cost(robots: int, camera: str, sim_seconds: float) -> float:
+def engine_cost(robots: int, camera: str, sim_seconds: float, full_frame_render: bool = False) -> float:
     """Wall seconds per sim second of stepping plus every sensor and message at its rate."""
     settings = Settings(
         robots=robots, seed=1, duration=sim_seconds, speed=None, camera=camera, camera_rate=10.0, odom_noise=0.0,
         obstacles=True, lag=0.05, stall_timeout=2.0, publish_frames=False, await_participants=0, await_timeout=1.0,
+        full_frame_render=full_frame_render,
     )  # fmt: skip
     sim = Simulation(SimConfig(robots=robots, seed=1, camera=camera))
     out = Publisher(EncodingBus(), sim, settings)  # type: ignore[arg-type]
@@ -75,6 +78,36 @@ def engine_cost(robots: int, camera: str, sim_seconds: float) -> float:
     return wall / sim_seconds
 
 
+def render_frame_cost(robots: int, sim_seconds: float, seed: int) -> None:
+    """Per camera frame (CPU ms, this process only): the full-frame render pipeline against the
+    windowed one on the same frames, under the wandering 10 Hz driver; what the windowed camera
+    did with the frames; and whether both reported the same items."""
+    sim = Simulation(SimConfig(robots=robots, seed=seed, camera="render"))
+    full = windowed = 0.0
+    frames = differ = 0
+    for k in range(round(sim_seconds / sim.config.dt)):
+        if k % 10 == 0:
+            for i, rid in enumerate(sim.robot_ids):
+                sim.command(rid, 0.22, 0.9 * math.sin(0.05 * k + i))
+        sim.step()
+        if k % 10 == 0:
+            for rid in sim.robot_ids:
+                t0 = time.process_time()
+                reference = detect_items(sim.render(rid))
+                t1 = time.process_time()
+                found = sim.detect_windowed(rid)
+                t2 = time.process_time()
+                full, windowed, frames = full + t1 - t0, windowed + t2 - t1, frames + 1
+                differ += found != reference
+    s = sim.render_stats
+    sim.close()
+    print(
+        f"{robots:>6} {seed:>4} {frames:>6} {1e3 * full / frames:9.1f} {1e3 * windowed / frames:9.2f} {full / windowed:6.1f}x "
+        f"{100 * s.skipped / frames:7.1f}% {100 * s.empty / frames:5.1f}% {100 * s.windowed / frames:7.1f}% "
+        f"{100 * (s.full + s.fallback) / frames:5.1f}% {100 * s.pixel_share:7.1f}% {differ:>7}"
+    )
+
+
 def start_router(port: int) -> subprocess.Popen[bytes]:
     proc = subprocess.Popen(
         [sys.executable, "-m", "deploy.router", "--port", str(port)],
@@ -98,11 +131,11 @@ def env_for(port: int, namespace: str) -> dict[str, str]:
     return {**os.environ, "AURO_ZENOH_CONNECT": f"tcp/127.0.0.1:{port}", "AURO_NAMESPACE": namespace}
 
 
-def process_rtf(port: int, robots: int, camera: str, sim_seconds: float) -> float:
+def process_rtf(port: int, robots: int, camera: str, sim_seconds: float, *extra: str) -> float:
     """Real-time factor `python -m simulator --speed max` reports for its run."""
     proc = subprocess.run(
         [sys.executable, "-m", "simulator", "--robots", str(robots), "--camera", camera, "--speed", "max",
-         "--duration", str(sim_seconds)],
+         "--duration", str(sim_seconds), *extra],
         cwd=ROOT, env=env_for(port, f"bench{robots}{camera}"), capture_output=True, text=True, timeout=600, check=False,
     )  # fmt: skip
     match = re.search(r"mission over at sim [\d.]+ s after ([\d.]+) s wall \(x([\d.]+)\)", proc.stderr)
@@ -148,20 +181,30 @@ def main(argv: list[str] | None = None) -> int:
     fast_s, render_s = (5.0, 1.0) if args.quick else (20.0, 4.0)
 
     print("== engine + message encoding, no bus (wall s per sim s; camera 10 Hz) ==")
-    print(f"{'robots':>6} {'fast':>9} {'render':>9}")
+    print(f"{'robots':>6} {'fast':>9} {'render':>9} {'full-frame':>10}")
     for robots in (1, 2, 3):
-        fast, render = engine_cost(robots, "fast", fast_s), engine_cost(robots, "render", render_s)
-        print(f"{robots:>6} {fast:9.4f} {render:9.4f}")
+        fast, render = engine_cost(robots, "fast", fast_s), engine_cost(robots, "render", render_s * 2)
+        full = engine_cost(robots, "render", render_s, full_frame_render=True)
+        print(f"{robots:>6} {fast:9.4f} {render:9.4f} {full:10.4f}")
+
+    print("\n== render camera per frame: full frame vs windows (CPU ms per frame; frames by outcome) ==")
+    print(
+        f"{'robots':>6} {'seed':>4} {'frames':>6} {'full ms':>9} {'windows':>9} {'gain':>7} {'skipped':>8} {'empty':>6} "
+        f"{'windowed':>8} {'full':>6} {'pixels':>8} {'differ':>7}"
+    )
+    for robots, seed in ((1, 1), (3, 1), (3, 2)):
+        render_frame_cost(robots, render_s * 2, seed)
 
     port = 17000 + os.getpid() % 1000
     router = start_router(port)
     try:
         print("\n== python -m simulator --speed max alone on a router (real-time factor) ==")
-        print(f"{'robots':>6} {'fast':>9} {'render':>9}")
+        print(f"{'robots':>6} {'fast':>9} {'render':>9} {'full-frame':>10}")
         for robots in (1, 2, 3):
             fast = process_rtf(port, robots, "fast", fast_s * 2)
-            render = process_rtf(port, robots, "render", render_s * 2)
-            print(f"{robots:>6} {fast:8.1f}x {render:8.1f}x")
+            render = process_rtf(port, robots, "render", render_s * 4)
+            full = process_rtf(port, robots, "render", render_s * 2, "--full-frame-render")
+            print(f"{robots:>6} {fast:8.1f}x {render:8.1f}x {full:9.1f}x")
 
         print("\n== deterministic paced driver: --speed max vs --speed 1 (robot1 final pose) ==")
         seconds = 5.0 if args.quick else 10.0

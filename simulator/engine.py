@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -99,10 +100,11 @@ class Simulation:
         stats = self.render_stats
         if stats.frames:
             log.info(
-                "windowed camera: %d frames, %.1f %% skipped, %.1f %% windowed (%.2f windows each), %.1f %% full, "
-                "%d fallbacks; %.1f %% of the full frames' pixels rendered",
-                stats.frames, 100 * stats.skipped / stats.frames, 100 * stats.windowed / stats.frames,
-                stats.windows / max(1, stats.windowed), 100 * stats.full / stats.frames, stats.fallback, 100 * stats.pixel_share,
+                "windowed camera: %d frames, %.1f %% skipped, %.1f %% windows without items, %.1f %% windowed, "
+                "%.1f %% full, %d fallbacks; %.1f %% of the full frames' pixels rendered; %.2f ms CPU per frame",
+                stats.frames, 100 * stats.skipped / stats.frames, 100 * stats.empty / stats.frames,
+                100 * stats.windowed / stats.frames, 100 * stats.full / stats.frames, stats.fallback, 100 * stats.pixel_share,
+                1e3 * stats.seconds / stats.frames,
             )  # fmt: skip
         self.arena.close()
 
@@ -248,8 +250,11 @@ class Simulation:
     def detect_windowed(self, robot_id: str) -> list[detection.Detection]:
         """`detection.detect_items` on the camera image rendered only where items can be
         (`Arena.render_items`); nothing is rendered when no item can be in view."""
+        start = time.thread_time()
         image = self.arena.render_items(self.robot(robot_id).pose, self.render_stats)
-        return [] if image is None else detection.detect_items(image)
+        found = [] if image is None else detection.detect_items(image)
+        self.render_stats.seconds += time.thread_time() - start
+        return found
 
     def detect_fast(self, robot_id: str) -> list[detection.Detection]:
         """Analytic projection of the item spheres, clipped where ray tests find them occluded."""

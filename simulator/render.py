@@ -172,20 +172,16 @@ def item_coloured(rgb: Image) -> npt.NDArray[np.bool_]:
     return mask
 
 
-def edge_clear(window: Image, rect: Rect) -> bool:
-    """No item-coloured pixel on the window's outermost rows and columns, except those on the
-    image border (where `detect_items` drops a touching blob either way)."""
-    edges = [
-        line
-        for inside, line in (
-            (rect.y0 > 0, window[0]),
-            (rect.y1 < H, window[-1]),
-            (rect.x0 > 0, window[:, 0]),
-            (rect.x1 < W, window[:, -1]),
-        )
-        if inside
-    ]
-    return not edges or not item_coloured(np.concatenate(edges)[None, :, :]).any()
+def edge_clear(mask: npt.NDArray[np.bool_], rect: Rect) -> bool:
+    """No item-coloured pixel (`mask` of the window at `rect`) on the window's outermost rows and
+    columns, except those on the image border (where `detect_items` drops a touching blob
+    either way)."""
+    return not (
+        (rect.y0 > 0 and mask[0].any())
+        or (rect.y1 < H and mask[-1].any())
+        or (rect.x0 > 0 and mask[:, 0].any())
+        or (rect.x1 < W and mask[:, -1].any())
+    )
 
 
 @dataclass
@@ -193,15 +189,17 @@ class RenderStats:
     """What the windowed camera did, for benchmarks: frames by outcome, pixels rendered."""
 
     skipped: int = 0  # no item in view: nothing rendered
-    windowed: int = 0
+    empty: int = 0  # windows rendered, but no item-coloured pixel in them (all items hidden)
+    windowed: int = 0  # windows rendered and detected on
     full: int = 0  # planned full frames (an item at the camera, windows covering most of it)
     fallback: int = 0  # a window edge cut an item-coloured blob: the full frame was rendered
     windows: int = 0
     pixels: int = 0
+    seconds: float = 0.0  # CPU time of the calling thread, rendering and detecting [s]
 
     @property
     def frames(self) -> int:
-        return self.skipped + self.windowed + self.full + self.fallback
+        return self.skipped + self.empty + self.windowed + self.full + self.fallback
 
     @property
     def pixel_share(self) -> float:
@@ -216,9 +214,10 @@ def windowed_image(
     render: Callable[[Rect], Image],
     stats: RenderStats | None = None,
 ) -> Image | None:
-    """The image `detect_items` needs for items at `centres` (sphere `radius` [m]): None when no
-    item can be in view (the detector would find nothing), else a W x H canvas holding the
-    rendered windows (or the full frame `render(FULL)`) on floor grey."""
+    """The image `detect_items` needs for items at `centres` (sphere `radius` [m]): None when
+    the detector would find nothing (no item can be in view, or the windows hold no
+    item-coloured pixel), else a W x H canvas holding the rendered windows on floor grey, or
+    the full frame `render(FULL)` where windows do not pay or an edge check failed."""
     stats = stats if stats is not None else RenderStats()
     windows = plan_windows(camera, centres, radius)
     if windows is not None and not windows:
@@ -226,20 +225,24 @@ def windowed_image(
         return None
     if windows is not None:
         canvas = np.full((H, W, 3), CANVAS_GREY, dtype=np.uint8)
-        pixels = 0
-        for rect in windows:
+        seen = False
+        for n, rect in enumerate(windows):
             window = render(rect)
-            pixels += rect.area
-            if not edge_clear(window, rect):
+            stats.pixels += rect.area
+            mask = item_coloured(window)
+            if not edge_clear(mask, rect):
+                stats.windows += n + 1
+                stats.fallback += 1
                 break
+            seen = seen or bool(mask.any())
             canvas[rect.y0 : rect.y1, rect.x0 : rect.x1] = window
         else:
-            stats.windowed += 1
             stats.windows += len(windows)
-            stats.pixels += pixels
+            if not seen:
+                stats.empty += 1
+                return None
+            stats.windowed += 1
             return canvas
-        stats.fallback += 1
-        stats.pixels += pixels
     else:
         stats.full += 1
     stats.pixels += FULL.area

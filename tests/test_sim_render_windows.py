@@ -106,6 +106,46 @@ class TestWindows:
         assert render.plan_windows(cam, np.array([[0.02, 0.05, world.ITEM_Z]]), RADIUS) is None
 
 
+class TestWindowedImage:
+    CAM = (0.0, 0.0, world.CAMERA_POSITION[2], 0.0)
+    ITEM = np.array([[1.0, 0.2, world.ITEM_Z]])
+
+    def run(self, full: np.ndarray) -> tuple[np.ndarray | None, render.RenderStats, list[Rect]]:
+        asked: list[Rect] = []
+
+        def fake(rect: Rect) -> np.ndarray:
+            asked.append(rect)
+            return full[rect.y0 : rect.y1, rect.x0 : rect.x1].copy()
+
+        stats = render.RenderStats()
+        return render.windowed_image(self.CAM, self.ITEM, RADIUS, fake, stats), stats, asked
+
+    def test_windows_are_pasted_on_grey(self) -> None:
+        """An item inside its window is pasted at its place; everything else is floor grey."""
+        (rect,) = render.plan_windows(self.CAM, self.ITEM, RADIUS) or []
+        full = np.full((H, W, 3), 200, dtype=np.uint8)
+        cv2.circle(full, ((rect.x0 + rect.x1) // 2, (rect.y0 + rect.y1) // 2), 10, (255, 0, 0), -1)
+        image, stats, asked = self.run(full)
+        assert image is not None and asked == [rect] and stats.windowed == 1
+        assert (image[rect.y0 : rect.y1, rect.x0 : rect.x1] == full[rect.y0 : rect.y1, rect.x0 : rect.x1]).all()
+        assert (image[: rect.y0] == render.CANVAS_GREY).all()
+        assert detect_items(image) == detect_items(full)
+
+    def test_a_blob_cut_by_a_window_edge_falls_back_to_the_full_frame(self) -> None:
+        """A blob running over a window's edge inside the image makes it render the full frame."""
+        (rect,) = render.plan_windows(self.CAM, self.ITEM, RADIUS) or []
+        full = np.full((H, W, 3), 128, dtype=np.uint8)
+        cv2.circle(full, (rect.x1, (rect.y0 + rect.y1) // 2), 15, (0, 255, 0), -1)
+        image, stats, asked = self.run(full)
+        assert asked == [rect, FULL] and stats.fallback == 1
+        assert image is not None and (image == full).all()
+
+    def test_windows_without_item_colours_need_no_detection(self) -> None:
+        """Windows in which every item is hidden give None, as if nothing were in view."""
+        image, stats, asked = self.run(np.full((H, W, 3), 255, dtype=np.uint8))
+        assert image is None and len(asked) == 1 and stats.empty == 1
+
+
 class TestSceneColours:
     def test_no_scene_colour_passes_a_threshold(self) -> None:
         """Floor grey, white obstacles and sky, cyan, yellow and magenta pass no colour mask at
