@@ -16,6 +16,7 @@ import numpy.typing as npt
 import pybullet as pb
 
 from bus_schema import world
+from simulator import broadphase, raycast
 from simulator.render import FULL, Rect, RenderStats, window_projection, windowed_image
 
 FloatArray = npt.NDArray[np.float64]
@@ -73,6 +74,14 @@ class Arena:
                 pb.GEOM_BOX, halfExtents=half, visualFramePosition=frame, rgbaColor=[*MAGENTA, 1.0], physicsClientId=c
             )
             self.robot_ids.append(pb.createMultiBody(0.0, col, vis, (0.0, 0.0, 0.0), physicsClientId=c))
+        # Robots move only through place_robot, which keeps their poses for the queries below.
+        self._poses: list[tuple[float, float, float]] = [(0.0, 0.0, 0.0)] * robot_count
+        self._contact_bodies = list(self.static_ids)  # in world.static_shapes order
+        self._static_bounds = broadphase.StaticBounds(with_obstacles)
+        self._walls = raycast.boxes(raycast.wall_rows(), [])
+        self._obstacle_rows = raycast.obstacle_rows(with_obstacles)
+        self._cylinders = raycast.cylinders(with_obstacles)
+        self._ray_boxes: raycast.Boxes | None = None  # obstacles and robots as placed; None once a robot moves
         self._item_vis = {
             colour: pb.createVisualShape(pb.GEOM_SPHERE, radius=world.ITEM_DIAMETER / 2, rgbaColor=[*rgb, 1.0], physicsClientId=c)
             for colour, rgb in ITEM_RGB.items()
@@ -103,10 +112,44 @@ class Arena:
 
     def place_robot(self, index: int, x: float, y: float, yaw: float) -> None:
         pb.resetBasePositionAndOrientation(self.robot_ids[index], (x, y, 0.0), _quat(yaw), physicsClientId=self.client)
+        self._poses[index] = (x, y, yaw)
+        self._ray_boxes = None
 
     def contact(self, index: int, reach: float) -> tuple[float, tuple[float, float, float] | None]:
         """Smallest body distance [m] of robot `index` to anything within `reach` [m] (inf if
-        none), and the contact normal pointing from that obstacle towards the robot."""
+        none), and the contact normal pointing from that obstacle towards the robot.
+
+        pybullet measures only the bodies `broadphase` cannot rule out, nearest bound first,
+        until the rest cannot beat the best found; ties go to the earlier body in static then
+        robot order, and to Bullet's first point, so the result is `contact_bullet`'s."""
+        body = self.robot_ids[index]
+        cx, cy = broadphase.body_centre(*self._poses[index])
+        radius = broadphase.BODY_RADIUS
+        limit = reach + radius + broadphase.SLACK
+        # (bound on the distance from the body centre [m], order, body id)
+        candidates = [(b, k, self._contact_bodies[k]) for b, k in self._static_bounds.within(cx, cy, limit)]
+        for k, other in enumerate(self.robot_ids):
+            if k != index:
+                ox, oy = broadphase.body_centre(*self._poses[k])
+                b = math.hypot(cx - ox, cy - oy) - radius
+                if b <= limit:
+                    candidates.append((b, len(self._contact_bodies) + k, other))
+        candidates.sort()
+        best: tuple[float, int, int] | None = None  # (distance [m], order, point index)
+        normal: tuple[float, float, float] | None = None
+        for bound, order, other in candidates:
+            if best is not None and bound - radius - broadphase.SLACK > best[0]:
+                break
+            for n, point in enumerate(pb.getClosestPoints(body, other, reach, physicsClientId=self.client)):
+                key = (float(point[8]), order, n)
+                if best is None or key < best:
+                    best = key
+                    # point[7] is the normal on B pointing towards A (the robot).
+                    normal = (float(point[7][0]), float(point[7][1]), float(point[7][2]))
+        return (math.inf, None) if best is None else (best[0], normal)
+
+    def contact_bullet(self, index: int, reach: float) -> tuple[float, tuple[float, float, float] | None]:
+        """`contact` asking pybullet about every body (the reference the broad phase keeps to)."""
         body = self.robot_ids[index]
         best = math.inf
         normal: tuple[float, float, float] | None = None
@@ -145,23 +188,46 @@ class Arena:
             out[lo : lo + len(hits)] = [h[2] if h[0] >= 0 else 1.0 for h in hits]
         return out
 
+    def _replay_boxes(self) -> raycast.Boxes:
+        if self._ray_boxes is None:
+            self._ray_boxes = raycast.boxes(self._obstacle_rows, raycast.robot_rows(self._poses))
+        return self._ray_boxes
+
+    def _lidar_fractions(self, starts: FloatArray, ends: FloatArray, yaw: float) -> FloatArray:
+        """`raycast.fan_fractions`, with the rays that come near a cylinder asked of Bullet. The
+        robot around the ray start is parked under the floor meanwhile: Bullet usually ignores
+        a body around the ray start, but not always."""
+        out = raycast.fan_fractions(starts, ends, yaw, self._walls, self._replay_boxes())
+        ask = raycast.near_cylinders(starts, ends, self._cylinders) <= out
+        if ask.any():
+            hosts = np.flatnonzero(raycast.inside(starts[0], raycast.boxes([], raycast.robot_rows(self._poses)))).tolist()
+            for z in (HIDDEN_Z, 0.0):
+                for k in hosts:
+                    x, y, yaw = self._poses[k]
+                    pb.resetBasePositionAndOrientation(self.robot_ids[k], (x, y, z), _quat(yaw), physicsClientId=self.client)
+                if z == HIDDEN_Z:
+                    out[ask] = self.ray_fractions(starts[ask], ends[ask])
+        return out
+
     def lidar(self, pose: tuple[float, float, float]) -> list[float | None]:
         """360 ranges [m] from the lidar mount, counter-clockwise from straight ahead; None
         outside range_min..range_max. The ray origin lies inside the robot's own box, which
-        Bullet's ray test does not report, so a robot never sees itself."""
-        x, y, yaw = pose
-        lx, ly, lz = world.LIDAR_POSITION
-        c, s = math.cos(yaw), math.sin(yaw)
-        ox, oy = x + c * lx - s * ly, y + s * lx + c * ly
+        is not reported, so a robot never sees itself.
+
+        The ranges are Bullet's (`lidar_bullet`'s, with the robot's own body out of the way),
+        from `raycast`'s replay of its ray test. (The fast camera's occlusion rays stay with
+        pybullet: they are short and few, and there Bullet costs less than the replay.)"""
         rmin, rmax = world.LIDAR_RANGE
-        a = self._lidar_angles + yaw
-        n = a.size
-        starts = np.empty((n, 3))
-        starts[:, 0], starts[:, 1], starts[:, 2] = ox, oy, lz
-        ends = np.empty((n, 3))
-        ends[:, 0] = ox + rmax * np.cos(a)
-        ends[:, 1] = oy + rmax * np.sin(a)
-        ends[:, 2] = lz
+        starts, ends = raycast.lidar_rays(pose, self._lidar_angles)
+        ranges: list[float] = (self._lidar_fractions(starts, ends, pose[2]) * rmax).tolist()
+        return [round(r, 4) if rmin <= r < rmax - 1e-6 else None for r in ranges]
+
+    def lidar_bullet(self, pose: tuple[float, float, float]) -> list[float | None]:
+        """`lidar` from pybullet's ray test alone, as it was: the reference the replay keeps
+        to. Bullet usually ignores the robot's own body around the ray origin; at some poses
+        it reports it at range 0 instead (then None)."""
+        rmin, rmax = world.LIDAR_RANGE
+        starts, ends = raycast.lidar_rays(pose, self._lidar_angles)
         ranges = self.ray_fractions(starts, ends) * rmax
         return [round(float(r), 4) if rmin <= r < rmax - 1e-6 else None for r in ranges]
 
