@@ -3,7 +3,10 @@
 A paced participant (a loop that drives robots: controller, nav planner) holds a liveliness
 token `alive/pace/{name}` and publishes `pace/{name}` with the sim time it waits for each time
 it sleeps. The simulator never publishes a time more than its lag bound past the slowest live
-participant's `awaiting`, so the world cannot outrun the services at `--speed max`.
+participant's `awaiting`, so the world cannot outrun the services at `--speed max`. An
+input-driven participant (the pose service) acks each input it has handled instead
+(`handled`), and the simulator publishes no clock stamp past its newest: a loop woken at t
+finds the poses of every odometry stamped up to t.
 """
 
 from __future__ import annotations
@@ -19,11 +22,13 @@ from bus_schema.bus import Bus, Envelope
 from bus_schema.messages import Clock as ClockMsg
 from bus_schema.messages import PaceAck
 
+INPUT_EPSILON = 1e-6  # [s] an INPUT ack's `awaiting` lies this far past the newest handled stamp
+
 
 class Clock:
     """Sim time as the simulator publishes it. `now` is 0.0 before the first tick."""
 
-    def __init__(self, bus: Bus, participant: str | None = None) -> None:
+    def __init__(self, bus: Bus, participant: str | None = None, input_driven: bool = False) -> None:
         self._bus = bus
         self.participant = participant
         self.now = 0.0
@@ -34,6 +39,8 @@ class Clock:
         self._sub.on_update.append(self._on_clock)
         self._pace_key = keys.pace(participant) if participant else None
         if participant:
+            if input_driven:  # first: the simulator must not take it for a control loop
+                bus.declare_token(keys.alive_pace_input(participant))
             bus.declare_token(keys.alive_pace(participant))
         self._last_ack = -1.0
 
@@ -51,6 +58,16 @@ class Clock:
 
     def _ack(self, awaiting: float) -> None:
         if self._pace_key is not None and awaiting != self._last_ack:
+            self._last_ack = awaiting
+            self._bus.publish(self._pace_key, PaceAck(participant=self.participant or "", awaiting=awaiting))
+
+    def handled(self, stamp: float) -> None:
+        """An input-driven participant has handled every input stamped up to `stamp` [s]: the
+        simulator may now publish clock stamps up to it."""
+        if self._pace_key is None:
+            return
+        awaiting = round(stamp + INPUT_EPSILON, 9)
+        if awaiting > self._last_ack:
             self._last_ack = awaiting
             self._bus.publish(self._pace_key, PaceAck(participant=self.participant or "", awaiting=awaiting))
 

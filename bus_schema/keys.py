@@ -106,12 +106,19 @@ def alive_pace(participant: str) -> str:
     return f"alive/pace/{_chunk(participant, 'participant')}"
 
 
+def alive_pace_input(participant: str) -> str:
+    """Liveliness token held, besides `alive_pace`, by a paced participant driven by inputs (it
+    acks the inputs it has handled, and the simulator publishes no clock stamp past them)."""
+    return f"alive/pace_input/{_chunk(participant, 'participant')}"
+
+
 # --- subscription patterns -------------------------------------------------------------------
 
 ALL = "**"
 ALL_ALIVE = "alive/*"
 ALL_PACE = "pace/*"
 ALL_PACE_ALIVE = "alive/pace/*"
+ALL_PACE_INPUT_ALIVE = "alive/pace_input/*"
 ALL_POSES = "*/pose"
 ALL_STATES = "*/state"
 ALL_SCANS = "*/scan"
@@ -139,6 +146,18 @@ def fleet_state(robot: str) -> str:
 _MUST_ARRIVE_SUFFIXES = ("item_log", "item_holders", "estop", "nav/status", "state", "mission", "pace", "clock")
 
 
+# Keys that paced control loops publish at their ticks (nav planner, world model, controllers).
+# Loops woken at the same stamp t tick concurrently, so a loop ticking at t can count only on
+# another loop's samples stamped before t; samples of the simulator and of input-driven
+# participants stamped up to t are all out before the clock reaches t.
+_TICK_OUTPUT_SUFFIXES = ("nav/feedback", "nav/status", "nav/plan", "fleet/state")
+
+
+def tick_output(rel: str) -> bool:
+    """True for keys (or patterns) published by control loops at their ticks."""
+    return rel.startswith("world/") or rel.endswith(_TICK_OUTPUT_SUFFIXES)
+
+
 def must_arrive(rel: str) -> bool:
     """True for keys whose publishers use congestion control BLOCK."""
     return rel.startswith("pace/") or rel.endswith(_MUST_ARRIVE_SUFFIXES)
@@ -159,7 +178,8 @@ def _validate() -> None:
     examples = [
         CLOCK, ITEM_HOLDERS, ITEM_LOG, ESTOP, SIM_TRUTH, SIM_MISSION, SIM_ITEM_LOG_HISTORY, SVC_ITEM_ASSESSMENT,
         SVC_RANDOM_GOAL, pace("controller-robot1"), alive("nav_planner-robot1"),
-        alive_pace("nav_planner-robot1"), ALL, ALL_ALIVE, ALL_PACE, ALL_PACE_ALIVE, ALL_POSES,
+        alive_pace("nav_planner-robot1"), alive_pace_input("pose-robot1"), ALL, ALL_ALIVE, ALL_PACE, ALL_PACE_ALIVE,
+        ALL_PACE_INPUT_ALIVE, ALL_POSES,
         ALL_STATES, ALL_SCANS, ALL_ITEMS, ALL_CAMERAS, ALL_PLANS, ALL_NAV_STATUS,
         WORLD_ITEMS, WORLD_COVERAGE, ALL_FLEET_STATES,
     ]  # fmt: skip

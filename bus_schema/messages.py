@@ -43,7 +43,10 @@ class Clock(Message):
 
 
 class PaceAck(Message):
-    """A paced participant tells the simulator it has finished all work before `awaiting` [s]."""
+    """A paced participant tells the simulator how far its work has got: a control loop, that it
+    has finished all work before `awaiting` [s] (the sim time it sleeps until); an input-driven
+    participant (one holding `alive/pace_input/{name}`, the pose service), that it has handled
+    every input stamped before `awaiting`."""
 
     participant: str = Field(min_length=1, max_length=128)
     awaiting: Stamp

@@ -122,37 +122,86 @@ def participant_name(key: str) -> str:
 
 @dataclass
 class ClockSchedule:
-    """When the simulator publishes `auro/clock`: only when someone needs it.
+    """When the simulator publishes `auro/clock`: only when someone needs it, and only once the
+    input-driven participants have handled every input up to it.
 
-    Every paced participant says which sim time it sleeps until (its ack's `awaiting`), so the
-    clock is published on the first step at or after any stamp a live participant awaits, when a
-    participant has joined without acking yet (it waits for its first sample), and otherwise at
-    least every `heartbeat` sim seconds for observers that only watch it (progress displays).
-    Between those stamps nobody is waiting for the clock, and a sample would only cost every
-    subscriber a wake-up.
+    Every paced loop says which sim time it sleeps until (its ack's `awaiting`), so the clock is
+    published on the first step at or after any stamp a live loop awaits, when a participant has
+    joined without acking yet (it waits for its first sample), and otherwise at least every
+    `heartbeat` sim seconds for observers that only watch it (progress displays). Between those
+    stamps nobody is waiting for the clock, and a sample would only cost every subscriber a
+    wake-up. An input-driven participant (the pose service, driven by odometry) acks past the
+    newest input it has handled; a stamp is published only once each has handled the newest
+    input published up to it (`inputs_through`), so a loop woken at t reads their outputs of
+    every input up to t. One that holds the clock for more than `stall_timeout` wall seconds is
+    passed over until it acks again.
 
     heartbeat: the longest gap between two published stamps [sim s]
+    stall_timeout: how long an input-driven participant may hold the clock [wall s]
     """
 
     heartbeat: float = 0.1
+    stall_timeout: float = 2.0
     last: float = -math.inf  # the newest published stamp [s]
     _announce: bool = True  # publish on the next chance regardless (a newcomer waits for a sample)
+    _held_since: float | None = None  # wall time [s] since an input participant holds a stamp
+    _passed_over: dict[str, float | None] = field(default_factory=dict)  # name -> the ack it stalled on
 
     def joined(self) -> None:
         """A participant joined: it waits for a clock sample before it can ack."""
         self._announce = True
 
-    def due(self, now: float, live: Iterable[str], acks: Mapping[str, float]) -> bool:
-        """Must the clock be published at sim time `now` [s]?"""
+    def wanted(self, now: float, ticking: Iterable[str], acks: Mapping[str, float]) -> bool:
+        """Does anyone need the clock at sim time `now` [s]?"""
         if now <= self.last + _EPS:
             return False
         if self._announce or now - self.last >= self.heartbeat - _EPS:
             return True
-        for name in live:
+        for name in ticking:
             awaiting = acks.get(name)
             if awaiting is None or self.last + _EPS < awaiting <= now + _EPS:
                 return True
         return False
+
+    def holders(self, inputs_through: float, inputs: Iterable[str], acks: Mapping[str, float]) -> list[str]:
+        """The input-driven participants that have not yet handled the inputs stamped `inputs_through` [s]."""
+        held = []
+        for name in inputs:
+            ack = acks.get(name)
+            if name in self._passed_over:
+                if self._passed_over[name] == ack:
+                    continue
+                del self._passed_over[name]
+            if ack is None or ack <= inputs_through + _EPS:
+                held.append(name)
+        return held
+
+    def due(
+        self,
+        now: float,
+        ticking: Iterable[str],
+        acks: Mapping[str, float],
+        inputs: Iterable[str] = (),
+        wall: float = 0.0,
+        inputs_through: float | None = None,
+    ) -> tuple[bool, list[str]]:
+        """Must the clock be published at sim time `now` [s]? `inputs_through` [s] is the stamp of
+        the newest input the input-driven participants were sent (default `now`). Also returns
+        the input-driven participants newly passed over for stalling (to be logged)."""
+        if not self.wanted(now, ticking, acks):
+            return False, []
+        held = self.holders(now if inputs_through is None else inputs_through, inputs, acks)
+        if not held:
+            self._held_since = None
+            return True, []
+        if self._held_since is None:
+            self._held_since = wall
+        if wall - self._held_since <= self.stall_timeout:
+            return False, []
+        for name in held:
+            self._passed_over[name] = acks.get(name)
+        self._held_since = None
+        return True, held
 
     def published(self, now: float) -> None:
         self.last = now

@@ -190,6 +190,9 @@ class Publisher:
         # The same item logs, served on `sim/item_log_history` for a logger whose replay from
         # the cache did not come (the cache's history can lose the race with live samples).
         self.item_logs: list[ItemLog] = []
+        # The newest odometry's stamp: input-driven participants (the pose services) must have
+        # handled it before the clock may be published.
+        self.odom_stamp = 0.0
 
     def clock(self) -> None:
         # Every step: skip validation, the stamp is ours and finite by construction.
@@ -205,7 +208,7 @@ class Publisher:
         )
 
     def odometry(self) -> None:
-        stamp = self.sim.time
+        stamp = self.odom_stamp = self.sim.time
         for robot in self.sim.robots:
             x, y, yaw = robot.odom_pose
             if abs(x) > ODOM_LIMIT or abs(y) > ODOM_LIMIT:
@@ -383,10 +386,10 @@ class OrderedInbox:
             self.wake.set()
 
 
-def _pace_snapshot(bus: Bus) -> set[str]:
+def _pace_snapshot(bus: Bus, pattern: str = keys.ALL_PACE_ALIVE) -> set[str]:
     """The paced participants' liveliness tokens present now (relative keys), by a blocking
     liveliness query that ends when every router has answered."""
-    replies = bus.session.liveliness().get(bus.key(keys.ALL_PACE_ALIVE), timeout=STARTUP_SYNC_TIMEOUT)
+    replies = bus.session.liveliness().get(bus.key(pattern), timeout=STARTUP_SYNC_TIMEOUT)
     found = set()
     for reply in replies:
         if reply.ok is not None:
@@ -428,10 +431,10 @@ async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Eve
 
     estop.on_update.append(on_estop)
     pace_alive = bus.alive(keys.ALL_PACE_ALIVE)
-    live: list[str] = []
+    live: list[str] = []  # live paced participants
     live_dirty = True  # recompute `live` only when a liveliness token came or went
 
-    schedule = ClockSchedule(heartbeat=CLOCK_HEARTBEAT)
+    schedule = ClockSchedule(heartbeat=CLOCK_HEARTBEAT, stall_timeout=settings.stall_timeout)
 
     def on_token(_key: str, alive: bool) -> None:
         nonlocal live_dirty
@@ -441,6 +444,15 @@ async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Eve
         wake.set()
 
     pace_alive.listeners.append(on_token)
+    # Participants that ack the inputs they handled (the pose service), not a sleep.
+    input_alive = bus.alive(keys.ALL_PACE_INPUT_ALIVE)
+    inputs: set[str] = set()
+
+    def on_input_token(key: str, alive: bool) -> None:
+        (inputs.add if alive else inputs.discard)(participant_name(key))
+        wake.set()
+
+    input_alive.listeners.append(on_input_token)
     gate = PaceGate(lag=settings.lag, stall_timeout=settings.stall_timeout)
     pacer = WallPacer(settings.speed)
 
@@ -468,12 +480,13 @@ async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Eve
     # The liveliness subscriber's history arrives asynchronously (slowly on a loaded machine):
     # before the first step, make sure it holds every paced participant already up, so none of
     # them sees the clock start without it.
-    present = await asyncio.to_thread(_pace_snapshot, bus)
-    try:
-        await pace_alive.wait_for(lambda tokens: present <= tokens, STARTUP_SYNC_TIMEOUT)
-    except TimeoutError:
-        log.warning("liveliness of %s not seen after %.0f s", ", ".join(sorted(present - pace_alive.tokens)),
-                    STARTUP_SYNC_TIMEOUT)  # fmt: skip
+    for watch, pattern in ((input_alive, keys.ALL_PACE_INPUT_ALIVE), (pace_alive, keys.ALL_PACE_ALIVE)):
+        present = await asyncio.to_thread(_pace_snapshot, bus, pattern)
+        try:
+            await watch.wait_for(lambda tokens, present=present: present <= tokens, STARTUP_SYNC_TIMEOUT)  # type: ignore[misc]
+        except TimeoutError:
+            log.warning("liveliness of %s not seen after %.0f s", ", ".join(sorted(present - watch.tokens)),
+                        STARTUP_SYNC_TIMEOUT)  # fmt: skip
     if settings.await_participants:
         try:
             await pace_alive.wait_for(lambda t: len(t) >= settings.await_participants, settings.await_timeout)
@@ -484,13 +497,28 @@ async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Eve
             )  # fmt: skip
     out.item_state()
     publish_due()
-    out.clock()
-    schedule.published(sim.time)
 
-    def clock_if_due() -> None:
-        if schedule.due(sim.time, live, acks):
+    def clock_if_due() -> bool:
+        ticking = [n for n in live if n not in inputs]
+        due, passed_over = schedule.due(
+            sim.time, ticking, acks, [n for n in live if n in inputs], time.monotonic(), out.odom_stamp
+        )
+        for name in passed_over:
+            log.warning("input-driven participant %s held the clock for %.1f s at sim %.2f s; passing it over until it acks",
+                        name, settings.stall_timeout, sim.time)  # fmt: skip
+        if due:
             out.clock()
             schedule.published(sim.time)
+        return due
+
+    # The first stamp too waits for the input-driven participants' outputs of the first samples.
+    live = [participant_name(k) for k in pace_alive.tokens]
+    live_dirty = False
+    while not clock_if_due() and not stop.is_set():
+        wake.clear()
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(wake.wait(), WAIT_POLL)
+        live = [participant_name(k) for k in pace_alive.tokens]
 
     end_step = round(settings.duration / settings.dt)
     wall_start = time.monotonic()
@@ -542,7 +570,8 @@ async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Eve
         # An ack for a stamp already reached (the lag let the world run ahead), or a newcomer
         # waiting for its first sample: publish the present time before holding for them.
         clock_if_due()
-        decision = gate.decide(target, live, acks, now_wall)
+        # Input-driven participants react to what stepping produces: they never hold it.
+        decision = gate.decide(target, [n for n in live if n not in inputs], acks, now_wall)
         for name in decision.skipped:
             log.warning("paced participant %s stalled for %.1f s at sim %.2f s; skipping it until it acks", name,
                         settings.stall_timeout, sim.time)  # fmt: skip

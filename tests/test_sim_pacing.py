@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from simulator.pacing import PaceGate, WallPacer, participant_name
+from simulator.pacing import ClockSchedule, PaceGate, WallPacer, participant_name
 
 
 class TestPaceGate:
@@ -97,3 +97,47 @@ def test_participant_names_come_from_either_key() -> None:
     """Ack keys and liveliness keys map to the same participant name."""
     assert participant_name("pace/controller-robot1") == "controller-robot1"
     assert participant_name("alive/pace/controller-robot1") == "controller-robot1"
+
+
+class TestClockSchedule:
+    def test_publishes_only_awaited_stamps_and_heartbeats(self) -> None:
+        """Between a loop's acks nothing is published but the heartbeat; the awaited stamp is."""
+        s = ClockSchedule(heartbeat=0.1)
+        assert s.due(0.0, ["nav"], {})[0]  # a newcomer waits for its first sample
+        s.published(0.0)
+        acks = {"nav": 0.05}
+        assert [t for t in (0.01, 0.02, 0.03, 0.04) if s.due(t, ["nav"], acks)[0]] == []
+        assert s.due(0.05, ["nav"], acks)[0]
+        s.published(0.05)
+        assert not s.due(0.06, ["nav"], acks)[0]  # already served: it acks again before it is due
+        assert s.due(0.15, ["nav"], {"nav": 1.0})[0]  # the heartbeat
+        s.published(0.15)
+        assert not s.due(0.15, ["nav"], {"nav": 0.15})[0]  # never the same stamp twice
+
+    def test_an_ack_for_a_stamp_already_reached_is_served_at_once(self) -> None:
+        """With a lag the world may be past what a loop asks for: the present stamp is due."""
+        s = ClockSchedule(heartbeat=10.0)
+        s.published(0.0)
+        assert s.due(0.08, ["nav"], {"nav": 0.05})[0]
+
+    def test_input_driven_participants_hold_the_stamp_until_they_handled_it(self) -> None:
+        """A stamp is published only once the pose service has acked past its inputs of it."""
+        s = ClockSchedule(heartbeat=10.0, stall_timeout=2.0)
+        s.published(0.0)
+        acks = {"nav": 0.05, "pose": 0.040001}
+        assert s.due(0.05, ["nav"], acks, ["pose"], wall=0.0) == (False, [])
+        acks["pose"] = 0.050001
+        assert s.due(0.05, ["nav"], acks, ["pose"], wall=0.1) == (True, [])
+
+    def test_a_stalled_input_participant_is_passed_over_until_it_acks(self) -> None:
+        """One that holds the clock longer than the stall timeout is reported and passed over."""
+        s = ClockSchedule(heartbeat=10.0, stall_timeout=2.0)
+        s.published(0.0)
+        acks = {"nav": 0.05, "pose": 0.0}
+        assert s.due(0.05, ["nav"], acks, ["pose"], wall=10.0) == (False, [])
+        assert s.due(0.05, ["nav"], acks, ["pose"], wall=12.5) == (True, ["pose"])
+        s.published(0.05)
+        acks["nav"] = 0.1
+        assert s.due(0.1, ["nav"], acks, ["pose"], wall=12.6) == (True, [])  # still passed over
+        acks["pose"] = 0.02
+        assert s.due(0.11, ["nav"], {**acks, "nav": 0.11}, ["pose"], wall=12.7) == (False, [])  # acked again: held again

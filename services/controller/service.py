@@ -63,15 +63,18 @@ log = logging.getLogger("auro.controller")
 M = TypeVar("M", bound=BaseModel)
 
 HISTORY = 64  # messages kept per key for ticks that run after newer ones arrived
+STRICT = 1e-6  # [s] a strict history's tick at t reads samples stamped before t - STRICT
 MAX_BACKLOG = 0.5  # [sim s] a wake-up further behind than this runs one tick at the present
 
 
 class StampedHistory(Generic[M]):
     """The recent messages of one (possibly wildcard) subscription, per key, by stamp: a tick
-    at sim time t reads the newest message stamped at or before t, whatever arrived since."""
+    at sim time t reads the newest message stamped at or before t, whatever arrived since; with
+    `strict` (another control loop's outputs, `keys.tick_output`), stamped before t."""
 
-    def __init__(self, sub: Latest[M]) -> None:
+    def __init__(self, sub: Latest[M], strict: bool = False) -> None:
         self._by_key: dict[str, deque[M]] = {}
+        self._slack = -STRICT if strict else 1e-9
         for key, env in sub.by_key().items():
             self._on(key, env.msg)
         sub.on_update.append(lambda env: self._on(env.key, env.msg))
@@ -87,6 +90,7 @@ class StampedHistory(Generic[M]):
 
     def at(self, t: float, key: str | None = None) -> M | None:
         """The newest message stamped at or before `t` [s] (on `key`, or on any key)."""
+        t += self._slack
         if key is not None:
             queue = self._by_key.get(key)
             return _newest_until(queue, t) if queue else None
@@ -98,6 +102,7 @@ class StampedHistory(Generic[M]):
         return best
 
     def by_key_at(self, t: float) -> dict[str, M]:
+        t += self._slack
         out: dict[str, M] = {}
         for key, queue in self._by_key.items():
             msg = _newest_until(queue, t)
@@ -113,7 +118,7 @@ def _stamp_of(msg: BaseModel) -> float:
 
 def _newest_until(queue: deque[M], t: float) -> M | None:
     for msg in reversed(queue):
-        if _stamp_of(msg) <= t + 1e-9:
+        if _stamp_of(msg) <= t:
             return msg
     return None
 
@@ -175,7 +180,7 @@ class Controller:
             strategy = load_strategy(settings.strategy)(ctx)
         self.strategy = strategy
         self.extras: dict[str, StampedHistory[BaseModel]] = {
-            name: StampedHistory(bus.latest(key, msg_type, inbox=self.inbox_raw))
+            name: StampedHistory(bus.latest(key, msg_type, inbox=self.inbox_raw), strict=keys.tick_output(key))
             for name, (key, msg_type) in type(strategy).extra_inputs.items()
         }
         self.goal_id: str | None = None  # the newest goal sent, for its feedback
@@ -200,7 +205,8 @@ class Controller:
     def snapshot(self, now: float) -> Snapshot:
         """The inputs of the tick at sim time `now` [s]: the newest of each stamped at or before it."""
         self.inbox_raw.drain()
-        for status in self.nav.poll(until=now):
+        # The navigator ticks at the same stamps: its outputs count from the tick after theirs.
+        for status in self.nav.poll(until=now - STRICT):
             if status.state in TERMINAL:
                 self.inbox.append(NavResult(status.goal_id, status.state, status.reason, status.detail))
         events, self.inbox = tuple(self.inbox), []
@@ -209,7 +215,7 @@ class Controller:
             pose=self.pose.at(now),
             items=self.items.at(now),
             holding=holding_of(self.holders.at(now), self.settings.robot),
-            feedback=self.nav.feedback(self.goal_id, until=now) if self.goal_id else None,
+            feedback=self.nav.feedback(self.goal_id, until=now - STRICT) if self.goal_id else None,
             events=events,
             extras={name: sub.by_key_at(now) for name, sub in self.extras.items()},
         )

@@ -156,12 +156,19 @@ class Navigator:
 
     # --- goal lifecycle ----------------------------------------------------------------------
 
+    def refusal(self, goal: GoalSpec) -> str | None:
+        """Why `goal` would be refused (non-finite, off the map), or None when it is acceptable."""
+        if not all(math.isfinite(v) for v in (goal.x, goal.y, goal.xy_tolerance, goal.yaw_tolerance)):
+            return "goal has non-finite values"
+        if not self.costmap.in_bounds(goal.x, goal.y):
+            return f"goal ({goal.x:.2f}, {goal.y:.2f}) is outside the map"
+        return None
+
     def accept(self, goal: GoalSpec, now: float) -> tuple[bool, str, list[StatusEvent]]:
         """Take a new goal (preempting the active one); refuse goals off the map."""
-        if not all(math.isfinite(v) for v in (goal.x, goal.y, goal.xy_tolerance, goal.yaw_tolerance)):
-            return False, "goal has non-finite values", []
-        if not self.costmap.in_bounds(goal.x, goal.y):
-            return False, f"goal ({goal.x:.2f}, {goal.y:.2f}) is outside the map", []
+        refusal = self.refusal(goal)
+        if refusal is not None:
+            return False, refusal, []
         events: list[StatusEvent] = []
         if self.active is not None:
             old = self.active.goal.goal_id

@@ -117,6 +117,7 @@ class NavPlannerService:
         self._k_plan = keys.nav_plan(self.robot)
         self._estop = False
         self.ticks = 0
+        self._requests: list[tuple[float, GoalSpec | str]] = []  # (clock at arrival [s], goal or id to cancel)
 
     # --- bus inputs -----------------------------------------------------------------------------
 
@@ -129,29 +130,56 @@ class NavPlannerService:
             log.warning("e-stop %s by %r", "engaged" if env.msg.engaged else "released", env.msg.source)
         self._estop = env.msg.engaged
 
+    # Goals and cancels are answered at once but take effect at the first tick after the stamp
+    # they arrived at: the controller that sends them ticks at the same stamps as this loop, so
+    # whether a request beats this loop's own tick at that stamp is a race. Deferring it to the
+    # next tick makes the outcome the same whichever wins (a repeatable lock step), at the cost
+    # of at most one control period.
+
     def on_goal(self, goal: NavGoal) -> NavGoalResponse:
-        self.inbox.drain()
         spec = GoalSpec(
             goal.goal_id, goal.x, goal.y, goal.yaw, goal.xy_tolerance, goal.yaw_tolerance, goal.time_limit,
             tuple((k.x, k.y, k.radius) for k in goal.keep_out),
         )  # fmt: skip
-        accepted, reason, events = self.nav.accept(spec, self.clock.now)
-        self._publish_statuses(events)
-        if accepted:
-            yaw = "any" if goal.yaw is None else f"{goal.yaw:.2f}"
-            log.info("goal %s accepted: (%.2f, %.2f) yaw %s, tolerance %.2f m %s", goal.goal_id, goal.x, goal.y, yaw,
-                     goal.xy_tolerance, goal.behaviour)  # fmt: skip
-        else:
+        reason = self.nav.refusal(spec)
+        if reason is not None:
             log.warning("goal %s rejected: %s", goal.goal_id, reason)
-        return NavGoalResponse(goal_id=goal.goal_id, accepted=accepted, reason=reason)
+            return NavGoalResponse(goal_id=goal.goal_id, accepted=False, reason=reason)
+        self._requests.append((self.clock.now, spec))
+        yaw = "any" if goal.yaw is None else f"{goal.yaw:.2f}"
+        log.info("goal %s accepted: (%.2f, %.2f) yaw %s, tolerance %.2f m %s", goal.goal_id, goal.x, goal.y, yaw,
+                 goal.xy_tolerance, goal.behaviour)  # fmt: skip
+        return NavGoalResponse(goal_id=goal.goal_id, accepted=True)
+
+    def _pending_goal(self) -> str | None:
+        """The goal that will be active once the queued requests take effect."""
+        goal_id = self.nav.active.goal.goal_id if self.nav.active is not None else None
+        for _, request in self._requests:
+            goal_id = request.goal_id if isinstance(request, GoalSpec) else None
+        return goal_id
 
     def on_cancel(self, cancel: NavCancel) -> NavCancelResponse:
-        canceled, reason, events = self.nav.cancel(cancel.goal_id)
-        self._publish_statuses(events)
-        if canceled:
-            self._publish_twist(0.0, 0.0)
-            log.info("goal %s canceled", events[0].goal_id)
-        return NavCancelResponse(goal_id=events[0].goal_id if events else cancel.goal_id, canceled=canceled, reason=reason)
+        target = self._pending_goal()
+        if target is None:
+            return NavCancelResponse(goal_id=cancel.goal_id, canceled=False, reason="no active goal")
+        if cancel.goal_id is not None and cancel.goal_id != target:
+            reason = f"goal {cancel.goal_id} is not the active goal"
+            return NavCancelResponse(goal_id=cancel.goal_id, canceled=False, reason=reason)
+        self._requests.append((self.clock.now, target))
+        return NavCancelResponse(goal_id=target, canceled=True)
+
+    def _take_requests(self, now: float) -> None:
+        """Apply the goals and cancels that arrived at stamps before `now` [s], in order."""
+        while self._requests and self._requests[0][0] < now - 1e-9:
+            _, request = self._requests.pop(0)
+            if isinstance(request, GoalSpec):
+                _, _, events = self.nav.accept(request, now)
+                self._publish_statuses(events)
+            else:
+                canceled, _, events = self.nav.cancel(request)
+                self._publish_statuses(events)
+                if canceled:
+                    log.info("goal %s canceled", request)
 
     # --- outputs ---------------------------------------------------------------------------------
 
@@ -205,6 +233,7 @@ class NavPlannerService:
         self.nav.on_scan(lidar, angles, ranges, scan.range_min, scan.range_max)
 
     def tick(self, now: float) -> None:
+        self._take_requests(now)
         self._feed_scan()
         pose, stamp = self.tracker.pose(now)
         # Without fresh scans the costmap and collision check are stale: hold the goal and stop

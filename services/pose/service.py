@@ -29,7 +29,6 @@ from services.nav.odom_buffer import OdomBuffer
 log = logging.getLogger("auro.pose")
 
 STATS_PERIOD = 30.0  # [sim s] between localisation summaries in the log
-PACE_PERIOD = 0.05  # [sim s] between pacing acks
 
 
 @dataclass(frozen=True)
@@ -42,8 +41,9 @@ class PoseSettings:
 
 
 class PoseService:
-    def __init__(self, bus: Bus, settings: PoseSettings) -> None:
+    def __init__(self, bus: Bus, settings: PoseSettings, clock: Clock | None = None) -> None:
         self.bus = bus
+        self.clock = clock  # an input-driven pacing participant: acks each odometry it has turned into a pose
         self.settings = settings
         self.localiser = Localiser(world.occupancy_grid(settings.with_obstacles), settings.initial_pose)
         self.odom = OdomBuffer()
@@ -62,8 +62,12 @@ class PoseService:
         x, y, yaw = self.localiser.map_pose(odom_pose)
         if not (abs(x) <= 10 and abs(y) <= 10):
             log.warning("pose estimate (%.2f, %.2f) left the arena; not publishing", x, y)
+            if self.clock is not None:
+                self.clock.handled(msg.stamp)
             return
         self.bus.publish(self._key, RobotPose(stamp=msg.stamp, x=x, y=y, yaw=wrap(yaw), localised=self.localiser.localised))
+        if self.clock is not None:
+            self.clock.handled(msg.stamp)
         if msg.stamp - self._last_stats >= STATS_PERIOD:
             self._last_stats = msg.stamp
             sx, sy, sth = self.localiser.sigma
@@ -95,19 +99,18 @@ class PoseService:
 
 
 async def run_pose(bus: Bus, settings: PoseSettings, stop: asyncio.Event) -> None:
-    service = PoseService(bus, settings)
+    # The pose is event-driven, and on the navigation's critical path: as an input-driven paced
+    # participant it acks each odometry once its pose is out, and the simulator publishes no
+    # clock stamp past that, so a loop woken at t finds the pose of t (and a CPU-starved pose
+    # service cannot fall seconds of sim time behind at --speed max).
+    clock = Clock(bus, participant=f"pose-{settings.robot}", input_driven=True)
+    service = PoseService(bus, settings, clock)
     bus.latest(keys.odom(settings.robot), Odometry).on_update.append(service.on_odom)
     bus.latest(keys.scan(settings.robot), LaserScan).on_update.append(service.on_scan)
     x, y, yaw = settings.initial_pose
     log.info("pose service up: map -> odom starts at (%.2f, %.2f, %.2f); scan matching %s", x, y, yaw,
              "on" if settings.localise else "off")  # fmt: skip
-    # The pose is event-driven, but it is on the navigation's critical path: as a paced
-    # participant it keeps a CPU-starved pose service from falling seconds of sim time behind
-    # at --speed max (its acks come from the same loop that handles odometry, in order).
-    clock = Clock(bus, participant=f"pose-{settings.robot}")
-    async for _ in clock.every(PACE_PERIOD):
-        if stop.is_set():
-            return
+    await stop.wait()
 
 
 def _parse_pose(text: str) -> Pose2:

@@ -164,6 +164,7 @@ async def run_world_model(bus: Bus, settings: WorldModelSettings, stop: asyncio.
     await clock.wait_started()
     next_coverage = 0.0
     next_stats = STATS_PERIOD
+    later_states: list[FleetState] = []  # received, stamped at or after the present tick
     async for now in clock.every(PERIOD):
         if stop.is_set():
             break
@@ -179,8 +180,12 @@ async def run_world_model(bus: Bus, settings: WorldModelSettings, stop: asyncio.
                 service.pending[r], old = [], service.pending[r]
                 for m in old:
                     service.on_detections(r, m, now)
+        # The controllers tick at the same stamps: their states count from the tick after theirs.
         while (fenv := fleet.get_nowait()) is not None:
-            service.on_fleet_state(fenv.msg)
+            later_states.append(fenv.msg)
+        for state in [m for m in later_states if m.stamp < now - 1e-6]:
+            later_states.remove(state)
+            service.on_fleet_state(state)
         bus.publish(keys.WORLD_ITEMS, service.items_message(now))
         if now >= next_coverage:
             msg = service.coverage_message(now)
