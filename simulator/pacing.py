@@ -182,6 +182,7 @@ class ClockSchedule:
         ticking: Iterable[str],
         acks: Mapping[str, float],
         inputs: Iterable[str] = (),
+        *,
         wall: float = 0.0,
         inputs_through: float | None = None,
     ) -> tuple[bool, list[str]]:

@@ -501,7 +501,7 @@ async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Eve
     def clock_if_due() -> bool:
         ticking = [n for n in live if n not in inputs]
         due, passed_over = schedule.due(
-            sim.time, ticking, acks, [n for n in live if n in inputs], time.monotonic(), out.odom_stamp
+            sim.time, ticking, acks, [n for n in live if n in inputs], wall=time.monotonic(), inputs_through=out.odom_stamp
         )
         for name in passed_over:
             log.warning("input-driven participant %s held the clock for %.1f s at sim %.2f s; passing it over until it acks",
