@@ -103,7 +103,7 @@ def render_frame_cost(robots: int, sim_seconds: float, seed: int) -> None:
     sim.close()
     print(
         f"{robots:>6} {seed:>4} {frames:>6} {1e3 * full / frames:9.1f} {1e3 * windowed / frames:9.2f} {full / windowed:6.1f}x "
-        f"{100 * s.skipped / frames:7.1f}% {100 * s.empty / frames:5.1f}% {100 * s.windowed / frames:7.1f}% "
+        f"{100 * s.skipped / frames:7.1f}% {100 * s.windowed / frames:7.1f}% "
         f"{100 * (s.full + s.fallback) / frames:5.1f}% {100 * s.pixel_share:7.1f}% {differ:>7}"
     )
 
@@ -189,7 +189,7 @@ def main(argv: list[str] | None = None) -> int:
 
     print("\n== render camera per frame: full frame vs windows (CPU ms per frame; frames by outcome) ==")
     print(
-        f"{'robots':>6} {'seed':>4} {'frames':>6} {'full ms':>9} {'windows':>9} {'gain':>7} {'skipped':>8} {'empty':>6} "
+        f"{'robots':>6} {'seed':>4} {'frames':>6} {'full ms':>9} {'windows':>9} {'gain':>7} {'skipped':>8} "
         f"{'windowed':>8} {'full':>6} {'pixels':>8} {'differ':>7}"
     )
     for robots, seed in ((1, 1), (3, 1), (3, 2)):

@@ -100,11 +100,11 @@ class Simulation:
         stats = self.render_stats
         if stats.frames:
             log.info(
-                "windowed camera: %d frames, %.1f %% skipped, %.1f %% windows without items, %.1f %% windowed, "
+                "windowed camera: %d frames, %.1f %% skipped (no item in view), %.1f %% windowed (%.2f windows each), "
                 "%.1f %% full, %d fallbacks; %.1f %% of the full frames' pixels rendered; %.2f ms CPU per frame",
-                stats.frames, 100 * stats.skipped / stats.frames, 100 * stats.empty / stats.frames,
-                100 * stats.windowed / stats.frames, 100 * stats.full / stats.frames, stats.fallback, 100 * stats.pixel_share,
-                1e3 * stats.seconds / stats.frames,
+                stats.frames, 100 * stats.skipped / stats.frames, 100 * stats.windowed / stats.frames,
+                stats.windows / max(1, stats.windowed + stats.fallback), 100 * stats.full / stats.frames, stats.fallback,
+                100 * stats.pixel_share, 1e3 * stats.seconds / stats.frames,
             )  # fmt: skip
         self.arena.close()
 

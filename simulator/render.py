@@ -32,6 +32,10 @@ MARGIN = 4  # [px] around each item's image bounding box
 MERGE_SLACK = 4000  # [px²] extra area worth rendering to save one render call (~0.35 ms each)
 FULL_FRAME_SHARE = 0.6  # render the full frame when the windows would cover more of it
 NEAR_CLEARANCE = 0.02  # [m] a sphere this close to the camera plane is bounded by a full frame
+# pybullet draws a sphere as a polyhedron inside it (inradius about 0.956 of the radius) and
+# TinyRenderer culls back faces, so from well inside a sphere none of it shows: a robot parked
+# over an item does not see that item.
+INSIDE_INVISIBLE = 0.8  # [sphere radii] camera to sphere centre
 CANVAS_GREY = 128  # outside the windows: the floor's grey, zero saturation, never an item
 
 Image = npt.NDArray[np.uint8]
@@ -93,8 +97,9 @@ def sphere_rects(
     camera: tuple[float, float, float, float], centres: npt.NDArray[np.float64], radius: float, margin: int = MARGIN
 ) -> list[Rect] | None:
     """Window per sphere (world centres N x 3, common radius [m]) that holds its image plus
-    `margin` [px], clipped to the image; spheres out of view get none. None when a sphere too
-    close to the camera plane could be in view: only the full frame bounds it then.
+    `margin` [px], clipped to the image; spheres out of view or around the camera (see
+    INSIDE_INVISIBLE) get none. None when a sphere near the camera plane could be in view: only
+    the full frame bounds it then.
 
     The bounds are exact, not a projected disc's: image u depends only on left/forward, so its
     extremes over the sphere are those over its footprint disc in the horizontal plane (the
@@ -106,6 +111,8 @@ def sphere_rects(
     ch, sh, cv, sv = math.cos(half_h), math.sin(half_h), math.cos(half_v), math.sin(half_v)
     rects: list[Rect] = []
     for fwd, left, up in pc.tolist():
+        if fwd * fwd + left * left + up * up < (INSIDE_INVISIBLE * radius) ** 2:
+            continue
         if fwd <= radius + NEAR_CLEARANCE:
             # Wholly behind the camera or outside one of the frustum's side planes?
             outside = (
@@ -172,16 +179,20 @@ def item_coloured(rgb: Image) -> npt.NDArray[np.bool_]:
     return mask
 
 
-def edge_clear(mask: npt.NDArray[np.bool_], rect: Rect) -> bool:
-    """No item-coloured pixel (`mask` of the window at `rect`) on the window's outermost rows and
-    columns, except those on the image border (where `detect_items` drops a touching blob
-    either way)."""
-    return not (
-        (rect.y0 > 0 and mask[0].any())
-        or (rect.y1 < H and mask[-1].any())
-        or (rect.x0 > 0 and mask[:, 0].any())
-        or (rect.x1 < W and mask[:, -1].any())
-    )
+def edge_clear(window: Image, rect: Rect) -> bool:
+    """No item-coloured pixel on the window's outermost rows and columns, except those on the
+    image border (where `detect_items` drops a touching blob either way)."""
+    edges = [
+        line
+        for inside, line in (
+            (rect.y0 > 0, window[0]),
+            (rect.y1 < H, window[-1]),
+            (rect.x0 > 0, window[:, 0]),
+            (rect.x1 < W, window[:, -1]),
+        )
+        if inside
+    ]
+    return not edges or not item_coloured(np.concatenate(edges)[None, :, :]).any()
 
 
 @dataclass
@@ -189,8 +200,7 @@ class RenderStats:
     """What the windowed camera did, for benchmarks: frames by outcome, pixels rendered."""
 
     skipped: int = 0  # no item in view: nothing rendered
-    empty: int = 0  # windows rendered, but no item-coloured pixel in them (all items hidden)
-    windowed: int = 0  # windows rendered and detected on
+    windowed: int = 0
     full: int = 0  # planned full frames (an item at the camera, windows covering most of it)
     fallback: int = 0  # a window edge cut an item-coloured blob: the full frame was rendered
     windows: int = 0
@@ -199,7 +209,7 @@ class RenderStats:
 
     @property
     def frames(self) -> int:
-        return self.skipped + self.empty + self.windowed + self.full + self.fallback
+        return self.skipped + self.windowed + self.full + self.fallback
 
     @property
     def pixel_share(self) -> float:
@@ -214,10 +224,10 @@ def windowed_image(
     render: Callable[[Rect], Image],
     stats: RenderStats | None = None,
 ) -> Image | None:
-    """The image `detect_items` needs for items at `centres` (sphere `radius` [m]): None when
-    the detector would find nothing (no item can be in view, or the windows hold no
-    item-coloured pixel), else a W x H canvas holding the rendered windows on floor grey, or
-    the full frame `render(FULL)` where windows do not pay or an edge check failed."""
+    """The image `detect_items` needs for items at `centres` (sphere `radius` [m]): None when no
+    item can be in view (the detector would find nothing), else a W x H canvas holding the
+    rendered windows on floor grey, or the full frame `render(FULL)` where windows do not pay
+    or a window's edge check failed."""
     stats = stats if stats is not None else RenderStats()
     windows = plan_windows(camera, centres, radius)
     if windows is not None and not windows:
@@ -225,22 +235,16 @@ def windowed_image(
         return None
     if windows is not None:
         canvas = np.full((H, W, 3), CANVAS_GREY, dtype=np.uint8)
-        seen = False
         for n, rect in enumerate(windows):
             window = render(rect)
             stats.pixels += rect.area
-            mask = item_coloured(window)
-            if not edge_clear(mask, rect):
+            if not edge_clear(window, rect):
                 stats.windows += n + 1
                 stats.fallback += 1
                 break
-            seen = seen or bool(mask.any())
             canvas[rect.y0 : rect.y1, rect.x0 : rect.x1] = window
         else:
             stats.windows += len(windows)
-            if not seen:
-                stats.empty += 1
-                return None
             stats.windowed += 1
             return canvas
     else:

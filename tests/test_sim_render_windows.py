@@ -11,6 +11,7 @@ from collections.abc import Iterator
 
 import cv2
 import numpy as np
+import pybullet as pb
 import pytest
 from pydantic import BaseModel
 
@@ -98,12 +99,12 @@ class TestWindows:
         assert checked > 30
 
     def test_spheres_out_of_view_need_no_render_and_one_at_the_camera_the_full_frame(self) -> None:
-        """Behind the camera or outside the field of view: no window; around the camera: None."""
+        """Behind the camera or outside the field of view: no window; at the camera plane: None."""
         cam = (0.0, 0.0, world.CAMERA_POSITION[2], 0.0)
         behind = np.array([[-1.0, 0.0, world.ITEM_Z], [0.5, 1.5, world.ITEM_Z], [0.03, 0.3, world.ITEM_Z]])
         assert render.plan_windows(cam, behind, RADIUS) == []
-        assert render.plan_windows(cam, np.array([[0.05, 0.0, world.ITEM_Z]]), RADIUS) is None
-        assert render.plan_windows(cam, np.array([[0.02, 0.05, world.ITEM_Z]]), RADIUS) is None
+        assert render.plan_windows(cam, np.array([[0.07, 0.0, world.ITEM_Z]]), RADIUS) is None
+        assert render.plan_windows(cam, np.array([[0.03, 0.06, world.ITEM_Z]]), RADIUS) is None
 
 
 class TestWindowedImage:
@@ -140,11 +141,6 @@ class TestWindowedImage:
         assert asked == [rect, FULL] and stats.fallback == 1
         assert image is not None and (image == full).all()
 
-    def test_windows_without_item_colours_need_no_detection(self) -> None:
-        """Windows in which every item is hidden give None, as if nothing were in view."""
-        image, stats, asked = self.run(np.full((H, W, 3), 255, dtype=np.uint8))
-        assert image is None and len(asked) == 1 and stats.empty == 1
-
 
 class TestSceneColours:
     def test_no_scene_colour_passes_a_threshold(self) -> None:
@@ -174,6 +170,29 @@ class TestSceneColours:
                 image = arena.render((x, y, yaw))
                 assert not render.item_coloured(image).any()
                 assert arena.render_items((x, y, yaw)) is None
+        finally:
+            sim._sync_items()
+
+    def test_a_sphere_around_the_camera_is_not_drawn(self, sim: Simulation) -> None:
+        """With the camera well inside an item (a robot parked over it) no pixel of it shows,
+        whatever the view: the windowed camera leaves such a sphere out."""
+        arena = sim.arena
+        rng = random.Random(13)
+        item = next(iter(arena.item_bodies))
+        for item_id in arena.item_bodies:
+            arena.place_item(item_id, 0.0, 0.0, visible=False)
+        try:
+            for _ in range(16):
+                pose = free_pose(rng, [])
+                sim.teleport("robot1", pose)
+                cam = arena.camera_pose(pose)
+                offset = np.array([rng.gauss(0, 1) for _ in range(3)])
+                offset *= rng.uniform(0.0, render.INSIDE_INVISIBLE * RADIUS) / np.linalg.norm(offset)
+                centre = np.array(cam[:3]) + offset
+                body = arena.item_bodies[item]
+                pb.resetBasePositionAndOrientation(body, centre.tolist(), (0, 0, 0, 1), physicsClientId=arena.client)
+                assert not render.item_coloured(arena.render(pose)).any()
+                assert render.plan_windows(cam, centre[None, :], RADIUS) == []
         finally:
             sim._sync_items()
 
