@@ -34,6 +34,16 @@ def _quat(yaw: float) -> tuple[float, float, float, float]:
     return (0.0, 0.0, math.sin(yaw / 2.0), math.cos(yaw / 2.0))
 
 
+def _ray_test(client: int, starts: FloatArray, ends: FloatArray) -> FloatArray:
+    """pybullet's ray test in `client`: hit fraction along each ray, 1.0 where nothing is hit."""
+    out = np.ones(len(starts), dtype=np.float64)
+    for lo in range(0, len(starts), MAX_RAY_BATCH):
+        batch = slice(lo, lo + MAX_RAY_BATCH)
+        hits = pb.rayTestBatch(starts[batch].tolist(), ends[batch].tolist(), physicsClientId=client)
+        out[lo : lo + len(hits)] = [h[2] if h[0] >= 0 else 1.0 for h in hits]
+    return out
+
+
 class Arena:
     """One pybullet DIRECT client holding the world; close() disconnects it."""
 
@@ -82,6 +92,14 @@ class Arena:
         self._obstacle_rows = raycast.obstacle_rows(with_obstacles)
         self._cylinders = raycast.cylinders(with_obstacles)
         self._ray_boxes: raycast.Boxes | None = None  # obstacles and robots as placed; None once a robot moves
+        # The cylinders alone, built as above, for the lidar rays `raycast` leaves to Bullet:
+        # Bullet tests every body on its own, so its answer for a cylinder is the same here.
+        cylinders = [s for s in world.static_shapes(with_obstacles) if isinstance(s, world.Cylinder)]
+        self._cylinder_client = pb.connect(pb.DIRECT) if cylinders else -1
+        for shape in cylinders:
+            cc = self._cylinder_client
+            col = pb.createCollisionShape(pb.GEOM_CYLINDER, radius=shape.radius, height=shape.height, physicsClientId=cc)
+            pb.createMultiBody(0.0, col, -1, (shape.cx, shape.cy, shape.height / 2.0), _quat(0.0), physicsClientId=cc)
         self._item_vis = {
             colour: pb.createVisualShape(pb.GEOM_SPHERE, radius=world.ITEM_DIAMETER / 2, rgbaColor=[*rgb, 1.0], physicsClientId=c)
             for colour, rgb in ITEM_RGB.items()
@@ -106,6 +124,8 @@ class Arena:
             self._scene = None
         if self.client >= 0:
             pb.disconnect(physicsClientId=self.client)
+            if self._cylinder_client >= 0:
+                pb.disconnect(physicsClientId=self._cylinder_client)
             self.client = -1
 
     # --- robots ---------------------------------------------------------------------------
@@ -180,13 +200,7 @@ class Arena:
     def ray_fractions(self, starts: FloatArray, ends: FloatArray) -> FloatArray:
         """Hit fraction along each ray from starts[i] to ends[i]; 1.0 where nothing is hit.
         Items have no collision shape, so rays see walls, obstacles and robots only."""
-        out = np.ones(len(starts), dtype=np.float64)
-        for lo in range(0, len(starts), MAX_RAY_BATCH):
-            hits = pb.rayTestBatch(
-                starts[lo : lo + MAX_RAY_BATCH].tolist(), ends[lo : lo + MAX_RAY_BATCH].tolist(), physicsClientId=self.client
-            )
-            out[lo : lo + len(hits)] = [h[2] if h[0] >= 0 else 1.0 for h in hits]
-        return out
+        return _ray_test(self.client, starts, ends)
 
     def _replay_boxes(self) -> raycast.Boxes:
         if self._ray_boxes is None:
@@ -194,19 +208,12 @@ class Arena:
         return self._ray_boxes
 
     def _lidar_fractions(self, starts: FloatArray, ends: FloatArray, yaw: float) -> FloatArray:
-        """`raycast.fan_fractions`, with the rays that come near a cylinder asked of Bullet. The
-        robot around the ray start is parked under the floor meanwhile: Bullet usually ignores
-        a body around the ray start, but not always."""
+        """`raycast.fan_fractions` over the boxes, and Bullet's over the cylinders for the rays
+        that come near one."""
         out = raycast.fan_fractions(starts, ends, yaw, self._walls, self._replay_boxes())
         ask = raycast.near_cylinders(starts, ends, self._cylinders) <= out
         if ask.any():
-            hosts = np.flatnonzero(raycast.inside(starts[0], raycast.boxes([], raycast.robot_rows(self._poses)))).tolist()
-            for z in (HIDDEN_Z, 0.0):
-                for k in hosts:
-                    x, y, yaw = self._poses[k]
-                    pb.resetBasePositionAndOrientation(self.robot_ids[k], (x, y, z), _quat(yaw), physicsClientId=self.client)
-                if z == HIDDEN_Z:
-                    out[ask] = self.ray_fractions(starts[ask], ends[ask])
+            out[ask] = np.minimum(out[ask], _ray_test(self._cylinder_client, starts[ask], ends[ask]))
         return out
 
     def lidar(self, pose: tuple[float, float, float]) -> list[float | None]:
@@ -219,8 +226,10 @@ class Arena:
         pybullet: they are short and few, and there Bullet costs less than the replay.)"""
         rmin, rmax = world.LIDAR_RANGE
         starts, ends = raycast.lidar_rays(pose, self._lidar_angles)
-        ranges: list[float] = (self._lidar_fractions(starts, ends, pose[2]) * rmax).tolist()
-        return [round(r, 4) if rmin <= r < rmax - 1e-6 else None for r in ranges]
+        ranges = self._lidar_fractions(starts, ends, pose[2]) * rmax
+        valid: list[bool] = ((rmin <= ranges) & (ranges < rmax - 1e-6)).tolist()
+        rounded: list[float] = raycast.round_ranges(ranges, 4).tolist()
+        return [r if ok else None for r, ok in zip(rounded, valid, strict=True)]
 
     def lidar_bullet(self, pose: tuple[float, float, float]) -> list[float | None]:
         """`lidar` from pybullet's ray test alone, as it was: the reference the replay keeps

@@ -80,20 +80,13 @@ Row = tuple[float, float, float, float, float, float]  # cx, cy, hx, hy [m], yaw
 
 def boxes(static: list[Row], robots: list[Row]) -> Boxes:
     """Static bodies' boxes (cull box: the world AABB), then robots' (cull box: the box)."""
-    a = np.array(static + robots, dtype=np.float64).reshape(-1, 6)
-    c, s, half = np.cos(a[:, 4]), np.sin(a[:, 4]), a[:, 2:4]
-    robot = np.arange(len(a)) >= len(static)
-    aabb = np.stack([np.abs(c) * half[:, 0] + np.abs(s) * half[:, 1], np.abs(s) * half[:, 0] + np.abs(c) * half[:, 1]], 1)
-    return Boxes(
-        centre=a[:, :2],
-        cos=c,
-        sin=s,
-        core=half - MARGIN,
-        cull_cos=np.where(robot, c, 1.0),
-        cull_sin=np.where(robot, s, 0.0),
-        cull_half=np.where(robot[:, None], half, aabb),
-        height=a[:, 5],
-    )
+    rows = []
+    for k, (cx, cy, hx, hy, yaw, height) in enumerate(static + robots):
+        c, s = math.cos(yaw), math.sin(yaw)
+        cull = (1.0, 0.0, abs(c) * hx + abs(s) * hy, abs(s) * hx + abs(c) * hy) if k < len(static) else (c, s, hx, hy)
+        rows.append((cx, cy, c, s, hx - MARGIN, hy - MARGIN, *cull, height))
+    a = np.array(rows, dtype=np.float64).reshape(-1, 11)
+    return Boxes(a[:, 0:2], a[:, 2], a[:, 3], a[:, 4:6], a[:, 6], a[:, 7], a[:, 8:10], a[:, 10])
 
 
 def wall_rows() -> list[Row]:
@@ -251,7 +244,6 @@ def fan_fractions(starts: FloatArray, ends: FloatArray, yaw: float, walls: Boxes
     o, r = starts[0, :2], ends[:, :2] - starts[:, :2]
     (x0, x1), (y0, y1) = world.INTERIOR_X, world.INTERIOR_Y
     out = np.ones(n)
-    others = walls + boxes
     first = _outside((ox, oy), walls)
     if x0 < ox < x1 and y0 < oy < y1 and all(f[0] > STOP for f in first):
         # From inside the walls a ray's first step onto the wall it leaves by lands on that
@@ -262,6 +254,8 @@ def fan_fractions(starts: FloatArray, ends: FloatArray, yaw: float, walls: Boxes
             lam = np.where(v < 0.0, -d / v, np.inf).min(axis=1)
         out = np.where(lam < 1.0, lam, 1.0)
         others = boxes
+    else:
+        others = walls + boxes
     first = _outside((ox, oy), others)
     seen = [k for k, f in enumerate(first) if f[3] > 0.0]  # a ray starting inside a core misses it
     windows = [_fan_window(_extent((ox, oy), others, k), yaw, n) for k in seen]
@@ -321,8 +315,14 @@ def near_cylinders(starts: FloatArray, ends: FloatArray, cyl: Cylinders) -> Floa
     return best
 
 
-def inside(point: FloatArray, boxes: Boxes) -> npt.NDArray[np.bool_]:
-    """Whether a point (3,) [m] lies inside each box's core (its own body, for a lidar)."""
-    local = _to_frame(point[:2] - boxes.centre, boxes.cos, boxes.sin)
-    z = point[2]
-    return np.asarray(np.all(np.abs(local) <= boxes.core, axis=1) & (z >= MARGIN) & (z <= boxes.height - MARGIN))
+def round_ranges(values: FloatArray, digits: int = 4) -> FloatArray:
+    """`round(v, digits)` of each value, as Python rounds it (the double nearest the correctly
+    rounded decimal), for a fraction of the cost: rint of the scaled value agrees with Python's
+    choice except within rounding error of a tie, and those few go to Python."""
+    scale = 10.0**digits
+    scaled = values * scale
+    out = np.rint(scaled) / scale
+    near_tie = np.flatnonzero(np.abs(scaled - np.floor(scaled) - 0.5) < 1e-6)
+    if near_tie.size:
+        out[near_tie] = [round(v, digits) for v in values[near_tie].tolist()]
+    return out

@@ -83,8 +83,8 @@ class TestBroadPhase:
         assert touching > 100  # the poses do bring bodies within the step reach
 
     def test_the_lidar_leaves_every_robot_where_it_was(self) -> None:
-        """The lidar parks its own robot under the floor while Bullet casts the rays that pass
-        near a cylinder; afterwards every body is back and contacts are as before."""
+        """Scans from next to a cylinder (whose rays Bullet casts) move no body: contacts are
+        as before."""
         arena = Arena(2, True)
         try:
             poses = [(0.55, 1.0, 0.0), (0.9, 1.33, 1.0)]  # both near the cylinder at (1, 1)

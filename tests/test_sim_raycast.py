@@ -154,3 +154,12 @@ class TestLidarReplay:
             assert np.all(raycast.near_cylinders(starts, ends, raycast.cylinders(True))[on_cylinder] <= old[on_cylinder])
         finally:
             arena.close()
+
+
+class TestRounding:
+    def test_round_ranges_rounds_as_python_does(self) -> None:
+        """Random ranges, decimal ties and values a hair off them round exactly as round(v, 4)."""
+        rng = np.random.default_rng(1)
+        ties = (np.floor(rng.uniform(0, 35000, 50_000)) + 0.5) / 1e4
+        values = np.concatenate([rng.uniform(0.0, 3.5, 200_000), ties, ties + rng.uniform(-1e-12, 1e-12, ties.size)])
+        assert raycast.round_ranges(values, 4).tolist() == [round(v, 4) for v in values.tolist()]
