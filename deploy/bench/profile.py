@@ -452,7 +452,7 @@ def text(profile: Mapping[str, Any]) -> str:
 def load_psutil() -> Any:
     """psutil, imported only when a profile runs: `auro` registers this command on every start
     and must not need it. ImportError when it is not installed."""
-    import psutil  # type: ignore[import-untyped]  # noqa: PLC0415
+    import psutil  # noqa: PLC0415
 
     return psutil
 
