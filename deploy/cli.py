@@ -37,6 +37,7 @@ from deploy.argtypes import non_negative as _non_negative
 from deploy.argtypes import positive_seconds as _positive_seconds
 from deploy.argtypes import speed as _speed
 from deploy.progress import MissionMonitor, PlainDisplay, RichDisplay, show
+from deploy.provenance import git_state
 from deploy.runner import SIMULATOR, Runner, RunnerConfig, RunResult, port_free, port_listening
 from deploy.strategies import installed_strategies
 
@@ -219,6 +220,7 @@ def build_summary(
         "missing_processes": missing,
         "port": args.port,
         "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "git": git_state(),
         "outputs": {name: str(out / name) for name in RUN_OUTPUTS} | {"logs": str(out / "logs")},
     }
 

@@ -104,6 +104,7 @@ class TestMissions:
             assert int(row[f"{colour.lower()}_value"]) == summary["items"][colour]["value"]
             assert int(row[f"{colour.lower()}_count"]) == summary["items"][colour]["count"]
         assert all(n == 0 for n in summary["restarts"].values()), summary["restarts"]
+        assert set(summary["git"]) == {"revision", "dirty"}  # provenance: the code that made the run
         verify = verify_recording(tmp_path / "recording.rrd")
         assert verify.returncode == 0, verify.stderr
 

@@ -21,7 +21,6 @@ import json
 import os
 import re
 import shlex
-import subprocess
 import sys
 import time
 from collections.abc import Mapping, Sequence
@@ -41,6 +40,7 @@ from deploy import cli
 from deploy.bench import launch, probe
 from deploy.bench.launch import MissionSpec
 from deploy.cli import writable_dir_problem
+from deploy.provenance import git_state
 from deploy.strategies import installed_strategies as available_strategies
 
 POLL_PERIOD = 0.25  # [s] wall between two CPU polls of the process tree
@@ -573,19 +573,6 @@ async def _find_runner(port: int, timeout: float = 30.0) -> Any:
 
 
 # --- the command ----------------------------------------------------------------------------
-
-
-def git_state(root: Path = ROOT) -> dict[str, Any]:
-    def git(*args: str) -> str | None:
-        try:
-            done = subprocess.run(["git", *args], cwd=root, capture_output=True, text=True, check=True, timeout=30)
-        except (OSError, subprocess.SubprocessError):
-            return None
-        return done.stdout
-
-    revision = git("rev-parse", "--short", "HEAD")
-    status = git("status", "--porcelain")
-    return {"revision": revision.strip() if revision else None, "dirty": bool(status.strip()) if status is not None else None}
 
 
 class _Refused(Exception):
