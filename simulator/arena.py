@@ -283,11 +283,11 @@ class Arena:
 
     def _item_scene(self) -> Arena:
         """A second client holding only the bodies that can be in front of an item as seen from
-        a camera in the arena: obstacles, robots and the items, in this client's order. The
-        floor, home patch and walls never are (the camera is above the floor and every item; the
-        items lie inside the walls' convex interior, and a camera pushed into a wall looks out
-        of it), so rendering without them leaves every item pixel as it is and saves their
-        costly fill. Robot and item poses are copied over on every use."""
+        a camera in the arena: obstacles, robots and the items. The floor, home patch and walls
+        never are (the camera is above the floor and every item; the items lie inside the walls'
+        convex interior, and a camera pushed into a wall looks out of it), so rendering without
+        them leaves every item pixel as it is and saves their costly fill (the floor costs most
+        of a frame). Robot and item poses are copied over on every use."""
         if self._scene is None:
             scene = Arena(len(self.robot_ids), self.with_obstacles)
             c = scene.client
@@ -300,7 +300,6 @@ class Arena:
             for uid in [pb.getBodyUniqueId(n, physicsClientId=c) for n in range(pb.getNumBodies(physicsClientId=c))]:
                 if uid not in keep:
                     pb.removeBody(uid, physicsClientId=c)
-            scene.static_ids = [i for i in scene.static_ids if i in keep]
             self._scene = scene
         scene = self._scene
         for item_id, colour in self._item_colour.items():

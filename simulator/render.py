@@ -1,15 +1,16 @@
 """Windowed camera rendering: render only the parts of the camera image where items can be.
 
 The render-mode detector finds items by colour, and nothing in the arena but the items passes
-its colour thresholds (the floor and obstacles are grey or white, the walls cyan and yellow,
-the robots magenta, the sky white: hues 30, 90 and 150 and zero saturation all fall outside
-the red, green and blue bands). So a frame with no item in view is not rendered at all, and
-otherwise only rectangles around the items' exact image bounding boxes (plus a margin) are
-rendered, with an off-centre projection matrix that gives each window the very pixels of the
-full frame, and pasted onto a floor-grey canvas for the unchanged `detection.detect_items`.
-`compose` checks that no item-coloured pixel lies on a window edge inside the image (a blob cut
-by a window edge could pass for a whole one); if one does, the caller renders the full frame.
-Pure numpy and OpenCV; the caller supplies the renderer.
+its colour thresholds (floor, obstacles and sky are grey or white, zero saturation; walls,
+home patch and robots are yellow, cyan and magenta, OpenCV hues 30, 90 and 150, outside the
+red 0-10/170-180, green 45-85 and blue 110-130 bands, at every shade). So a frame with no item
+in view is not rendered at all; otherwise only rectangles around the items' exact image
+bounding boxes (plus a margin) are, each through an off-centre projection matrix that puts
+the full frame's pixels of that rectangle into the window, and pasted onto a floor-grey canvas
+for the unchanged `detection.detect_items`. `windowed_image` checks that no item-coloured
+pixel lies on a window edge inside the image (a blob cut by a window edge could pass for a
+whole one); if one does, it renders the full frame. Pure numpy and OpenCV; the caller supplies
+the renderer (`Arena.render_items`).
 """
 
 from __future__ import annotations
