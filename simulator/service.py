@@ -498,10 +498,16 @@ async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Eve
     out.item_state()
     publish_due()
 
+    # The clock waits for the input-driven participants only in the exact lock step. With a lag
+    # the world runs on while it waits, so the stamp it then publishes is late and every loop
+    # wakes late: there the clock goes out on time, as the lag allows anyway.
+    barrier = settings.lag == 0.0
+
     def clock_if_due() -> bool:
         ticking = [n for n in live if n not in inputs]
+        waited_for = [n for n in live if n in inputs] if barrier else []
         due, passed_over = schedule.due(
-            sim.time, ticking, acks, [n for n in live if n in inputs], wall=time.monotonic(), inputs_through=out.odom_stamp
+            sim.time, ticking, acks, waited_for, wall=time.monotonic(), inputs_through=out.odom_stamp
         )
         for name in passed_over:
             log.warning("input-driven participant %s held the clock for %.1f s at sim %.2f s; passing it over until it acks",
