@@ -200,7 +200,10 @@ class Latest(_Subscription[M]):
     async def next(self, timeout: float | None = None) -> M:
         """Wait for a message newer than the last call's; raises TimeoutError."""
         self._changed.clear()
-        await asyncio.wait_for(self._changed.wait(), timeout)
+        # asyncio.timeout, not wait_for: on Python 3.11 wait_for can swallow the cancellation of
+        # an enclosing timeout that fires at the same moment, and a retry loop then never ends.
+        async with asyncio.timeout(timeout):
+            await self._changed.wait()
         assert self._newest is not None
         return self._newest.msg
 
@@ -245,9 +248,10 @@ class Reliable(_Subscription[M]):
 
     async def recv(self, timeout: float | None = None) -> Envelope[M]:
         """The next queued message; raises TimeoutError."""
-        while not self._queue:
-            self._ready.clear()
-            await asyncio.wait_for(self._ready.wait(), timeout)
+        async with asyncio.timeout(timeout):
+            while not self._queue:
+                self._ready.clear()
+                await self._ready.wait()
         env = self._queue.popleft()
         if not self._queue:
             self._ready.clear()
@@ -370,8 +374,9 @@ class Bus:
         publisher.put(encode(message))
 
     def put_raw(self, rel: str, payload: bytes, encoding: zenoh.Encoding = ENCODING) -> None:
-        """Publish bytes as they are: for tools and fault tests, not for services."""
-        self.session.put(self.key(rel), payload, encoding=encoding)
+        """Publish bytes as they are: for tools and fault tests, not for services. It blocks
+        rather than drops under congestion: a fault injected must arrive."""
+        self.session.put(self.key(rel), payload, encoding=encoding, congestion_control=zenoh.CongestionControl.BLOCK)
 
     # --- subscribe --------------------------------------------------------------------------
 
