@@ -89,15 +89,6 @@ class Envelope(Generic[M]):
     received: float  # wall clock, time.monotonic() [s]
 
 
-# zenoh-python runs a plain callable on a Python thread of its own per subscription ("indirect");
-# ours only copy bytes and append to a deque, so they run on zenoh's receiving thread instead.
-_DIRECT = zenoh.handlers.Callback
-
-
-def _direct(callback: Callable[[Any], None], drop: Callable[[], None] | None = None) -> Any:
-    return _DIRECT(callback, drop, indirect=False)
-
-
 class Inbox:
     """Subscriptions whose samples wait in zenoh's own channels until the loop drains them.
 
@@ -110,7 +101,6 @@ class Inbox:
 
     def __init__(self) -> None:
         self._subs: list[_Subscription[Any]] = []
-        self.drained = 0
 
     def _add(self, sub: _Subscription[Any]) -> None:
         self._subs.append(sub)
@@ -128,7 +118,6 @@ class Inbox:
                     n += 1
             except zenoh.ZError:  # undeclared meanwhile (the bus is closing)
                 continue
-        self.drained += n
         return n
 
 
@@ -404,7 +393,9 @@ class Bus:
                 except RuntimeError:
                     self._scheduled = False
 
-        return _direct(callback)
+        # zenoh-python runs a plain callable on a Python thread of its own per subscription
+        # ("indirect"); this one only copies bytes and appends, so it runs on zenoh's thread.
+        return zenoh.handlers.Callback(callback, indirect=False)
 
     def latest(self, rel: str, message_type: type[M], inbox: Inbox | None = None) -> Latest[M]:
         """The newest message per key on `rel`. With an `inbox`, samples wait there (no loop

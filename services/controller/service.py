@@ -19,7 +19,6 @@ import asyncio
 import logging
 import uuid
 from collections import deque
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Generic, TypeVar
 
@@ -273,7 +272,7 @@ class Controller:
             self._publish_state(now)
             self._next_heartbeat = now + self.settings.state_period
 
-    async def run(self, stop: asyncio.Event, on_tick: Callable[[float], None] | None = None) -> None:
+    async def run(self, stop: asyncio.Event) -> None:
         s = self.settings
         start = await self.clock.wait_started()
         log.info("%s running strategy %s from sim time %.2f s", s.process, self.strategy.name, start)
@@ -286,7 +285,5 @@ class Controller:
                 tick = now
             while tick <= now + 1e-9 and not stop.is_set():
                 await self.tick(tick)
-                if on_tick is not None:
-                    on_tick(tick)
                 tick = round(tick + s.period, 9)
             await self.clock.sleep_until(grid_at_or_after(tick, s.wake_period))
