@@ -114,15 +114,21 @@ class TestPlan:
         assert "ground truth" in err
 
     def test_resume_reuses_only_matching_completed_runs(self, tmp_path: Path) -> None:
-        """A completed run of the same configuration is reusable; a failed or different one is not."""
+        """A completed run of the same configuration and revision is reusable; a failed or
+        different one, or one made by other or uncommitted code, is not."""
         spec = MissionSpec("seed-r1-s1", tmp_path, 1, 1, 30.0, "seed")
-        summary = {"exit_code": 0, "robots": 1, "seed": 1, "duration": 30.0, "strategy": "seed", "speed": "max", "camera": "fast"}
+        here = {"revision": "abc1234", "dirty": False}
+        summary = {"exit_code": 0, "robots": 1, "seed": 1, "duration": 30.0, "strategy": "seed", "speed": "max", "camera": "fast",
+                   "git": here}  # fmt: skip
         (tmp_path / "summary.json").write_text(json.dumps(summary), encoding="utf-8")
-        assert mission.reusable(spec)
-        (tmp_path / "summary.json").write_text(json.dumps(summary | {"duration": 60.0}), encoding="utf-8")
-        assert not mission.reusable(spec)
-        (tmp_path / "summary.json").write_text(json.dumps(summary | {"exit_code": 1}), encoding="utf-8")
-        assert not mission.reusable(spec)
+        assert mission.reusable(spec, here)
+        for changed in ({"duration": 60.0}, {"exit_code": 1}, {"git": {"revision": "def5678", "dirty": False}},
+                        {"git": {"revision": "abc1234", "dirty": True}}, {"git": None}):  # fmt: skip
+            (tmp_path / "summary.json").write_text(json.dumps(summary | changed), encoding="utf-8")
+            assert not mission.reusable(spec, here), changed
+        (tmp_path / "summary.json").write_text(json.dumps(summary), encoding="utf-8")
+        assert not mission.reusable(spec, here | {"dirty": True})
+        assert not mission.reusable(spec, {"revision": None, "dirty": None})
 
 
 @pytest.mark.slow

@@ -182,6 +182,20 @@ class TestTablesAndFigure:
         md = md_path.read_text(encoding="utf-8")
         assert "| seed | 1 | 2 | 15.0 ± 0.0 |" in md and "50 % (2 seeds)" in md and "Mission length 10 sim s" in md
 
+    def test_tables_name_the_revisions_that_made_the_runs(self, tmp_path: Path) -> None:
+        """Each run's revision comes from its summary.json's git block; the table names them all."""
+        for seed, git in ((1, {"revision": "abc1234", "dirty": False}), (2, {"revision": "abc1234", "dirty": True}), (3, None)):
+            folder = write_run(tmp_path, "seed", 1, seed, [(1.0, "RED")])
+            summary = json.loads((folder / "summary.json").read_text(encoding="utf-8"))
+            if git is not None:
+                (folder / "summary.json").write_text(json.dumps(summary | {"git": git}), encoding="utf-8")
+        runs, _ = results.load_runs(tmp_path / "runs")
+        assert [r.revision for r in runs] == ["abc1234", "abc1234+dirty", "unknown"]
+        csv_path, md_path = results.write_tables(results.aggregate(runs), tmp_path)
+        with csv_path.open(newline="", encoding="utf-8") as f:
+            assert next(csv.DictReader(f))["revisions"] == "abc1234 abc1234+dirty unknown"
+        assert "Made by revision abc1234, abc1234+dirty, unknown." in md_path.read_text(encoding="utf-8")
+
     def test_figure_is_a_png(self, bench: Path) -> None:
         """The score-vs-time figure is written as a PNG with every configuration."""
         runs, _ = results.load_runs(bench / "runs")

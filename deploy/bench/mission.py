@@ -14,12 +14,14 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from deploy import argtypes as a
 from deploy.bench import launch, plot, results
 from deploy.bench.launch import MissionSpec
 from deploy.bench.results import ORACLE, run_name
 from deploy.cli import writable_dir_problem
+from deploy.provenance import git_state
 from deploy.strategies import installed_strategies as available_strategies
 
 log = logging.getLogger("auro.bench")
@@ -62,14 +64,22 @@ def plan(
     ]
 
 
-def reusable(spec: MissionSpec) -> bool:
-    """A completed run of exactly this configuration already sits in the spec's folder."""
+def reusable(spec: MissionSpec, git: dict[str, Any]) -> bool:
+    """A completed run of exactly this configuration, made by this code, already sits in the
+    spec's folder. `git` is the current tree's `git_state()`: a run is reused only when it was
+    made at the same revision and neither its tree nor this one had uncommitted changes (a dirty
+    tree's code is not named by its revision)."""
     try:
         s = json.loads((spec.out / "summary.json").read_text(encoding="utf-8"))
     except (OSError, json.JSONDecodeError):
         return False
+    made_by = s.get("git") or {}
     return bool(
-        s.get("exit_code") == 0
+        git.get("revision") is not None
+        and git.get("dirty") is False
+        and made_by.get("revision") == git["revision"]
+        and made_by.get("dirty") is False
+        and s.get("exit_code") == 0
         and s.get("robots") == spec.robots
         and s.get("seed") == spec.seed
         and s.get("duration") == spec.duration
@@ -142,12 +152,15 @@ def cmd_mission(args: argparse.Namespace, parser: argparse.ArgumentParser) -> in
     specs = plan(args.strategy, args.robots, seeds, args.duration, out, speed=args.speed, camera=args.camera)
     if ORACLE in args.strategy:
         print("WARNING: strategy 'oracle' reads ground truth (sim/truth): a benchmark bound, not robot logic", file=sys.stderr)
-    todo = [s for s in specs if not (args.resume and reusable(s))]
+    git = git_state()
+    todo = [s for s in specs if not (args.resume and reusable(s, git))]
     print(
         f"bench mission: {len(specs)} mission(s) = {len(args.strategy)} strategy(ies) x {len(args.robots)} fleet size(s) x "
         f"{len(seeds)} seed(s) {seeds}, {args.duration:g} sim s each, {args.jobs} at once -> {out}"
         + (f"; {len(specs) - len(todo)} reused" if len(todo) < len(specs) else "")
     )
+    if args.resume and git.get("dirty") is not False:
+        print("bench mission: --resume reuses no run: this tree has uncommitted changes (or git cannot tell)", file=sys.stderr)
     if args.dry_run:
         for spec in todo:
             print(" ".join(spec.argv(0)).replace("--port 0", "--port <free>"))
@@ -173,6 +186,7 @@ def cmd_mission(args: argparse.Namespace, parser: argparse.ArgumentParser) -> in
         "missions_run": len(todo),
         "failed": [o.spec.name for o in outcomes if not o.ok],
         "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "git": git,
     }
     (out / "bench.json").write_text(json.dumps(meta, indent=2) + "\n", encoding="utf-8")
     print((out / "table.md").read_text(encoding="utf-8"))

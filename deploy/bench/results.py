@@ -16,6 +16,7 @@ import statistics
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -46,6 +47,7 @@ class Run:
     completed: bool  # the mission ran to its end (exit code 0)
     restarts: int  # service restarts during the run
     camera: str = "fast"
+    revision: str = "unknown"  # the code that made it: short git hash, "+dirty" if uncommitted changes
     times: tuple[float, ...] = ()
     scores: tuple[int, ...] = ()
 
@@ -101,11 +103,21 @@ def load_run(path: Path) -> Run:
             completed=int(summary.get("exit_code", 1)) == 0,
             restarts=sum(int(v) for v in summary.get("restarts", {}).values()),
             camera=str(summary.get("camera", "fast")),
+            revision=revision_of(summary),
             times=times,
             scores=scores,
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise RunError(f"{summary_path}: missing or bad field ({exc})") from None
+
+
+def revision_of(summary: dict[str, Any]) -> str:
+    """The revision named in a summary.json's `git` block ("unknown" for runs made before it)."""
+    git = summary.get("git") or {}
+    revision = git.get("revision") if isinstance(git, dict) else None
+    if not revision:
+        return "unknown"
+    return f"{revision}+dirty" if git.get("dirty") else str(revision)
 
 
 def load_runs(runs_dir: Path) -> tuple[list[Run], list[str]]:
@@ -166,6 +178,7 @@ class Row:
     oracle_fraction: float | None = None  # mean score / oracle's mean score on the same seeds
     oracle_pairs: int = 0  # seeds both ran
     per_seed: dict[int, int] = field(default_factory=dict)
+    revisions: tuple[str, ...] = ()  # the code revisions that made the completed runs
 
 
 def aggregate(runs: Iterable[Run]) -> list[Row]:
@@ -201,6 +214,7 @@ def aggregate(runs: Iterable[Run]) -> list[Row]:
                 intercept=intercept,
                 restarts=sum(r.restarts for r in done),
                 per_seed={r.seed: r.score for r in done},
+                revisions=tuple(sorted({r.revision for r in done})),
             )
         )
     oracle = {row.robots: row for row in rows if row.strategy == ORACLE}
@@ -229,6 +243,7 @@ CSV_FIELDS = (
     "strategy", "robots", "runs", "failed", "seeds", "score_mean", "score_std",
     *(f"{c.lower()}_{k}" for c in COLOURS for k in ("mean", "std")),
     "rtf_mean", "rtf_std", "wall_mean_s", "slope_per_min", "intercept", "restarts", "oracle_fraction", "oracle_pairs",
+    "revisions",
 )  # fmt: skip
 
 
@@ -257,6 +272,7 @@ def csv_rows(rows: Iterable[Row]) -> list[dict[str, str]]:
             "restarts": str(r.restarts),
             "oracle_fraction": _num(r.oracle_fraction),
             "oracle_pairs": str(r.oracle_pairs),
+            "revisions": " ".join(r.revisions),
         }
         for c in COLOURS:
             record[f"{c.lower()}_mean"] = _num(r.items_mean[c])
@@ -298,6 +314,9 @@ def markdown(rows: Sequence[Row], duration: float | None = None) -> str:
         )
     note = f"Mission length {duration:g} sim s. " if duration is not None else ""
     note += "Values are mean ± sample standard deviation over the completed runs; items are counts delivered."
+    revisions = sorted({v for r in rows for v in r.revisions})
+    if revisions:
+        note += f" Made by revision {', '.join(revisions)}."
     return head + "\n".join(lines) + "\n\n" + note + "\n"
 
 
