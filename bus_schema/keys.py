@@ -134,7 +134,7 @@ ALL_FLEET_STATES = "*/fleet/state"
 
 
 def fleet_state(robot: str) -> str:
-    """A fleet controller's FleetState (intent and claims); ends in `state`, so it must arrive."""
+    """A fleet controller's FleetState (intent and claims)."""
     return f"{_chunk(robot, 'robot')}/fleet/state"
 
 
@@ -142,25 +142,28 @@ def fleet_state(robot: str) -> str:
 # dropped final status strands a controller, a dropped clock sample leaves the participants that
 # wait for it asleep: the simulator publishes only the stamps someone awaits): their publishers
 # block briefly instead of dropping. Streams (odometry, scans, detections, pose, feedback) keep
-# zenoh's default drop.
-_MUST_ARRIVE_SUFFIXES = ("item_log", "item_holders", "estop", "nav/status", "state", "mission", "pace", "clock")
-
-
-# Keys that paced control loops publish at their ticks (nav planner, world model, controllers).
-# Loops woken at the same stamp t tick concurrently, so a loop ticking at t can count only on
+# zenoh's default drop. Which is which is written once, in `bus_schema.registry`.
+#
+# Keys that paced control loops publish at their ticks (nav planner, world model, controllers):
+# loops woken at the same stamp t tick concurrently, so a loop ticking at t can count only on
 # another loop's samples stamped before t; samples of the simulator and of input-driven
 # participants stamped up to t are all out before the clock reaches t.
-_TICK_OUTPUT_SUFFIXES = ("nav/feedback", "nav/status", "nav/plan", "fleet/state")
 
 
 def tick_output(rel: str) -> bool:
-    """True for keys (or patterns) published by control loops at their ticks."""
-    return rel.startswith("world/") or rel.endswith(_TICK_OUTPUT_SUFFIXES)
+    """True for keys (or patterns) published by control loops at their ticks (registry's `tick_output`)."""
+    from bus_schema import registry  # noqa: PLC0415  (the registry imports this module)
+
+    return any(entry.tick_output for entry in registry.matching(rel))
 
 
 def must_arrive(rel: str) -> bool:
-    """True for keys whose publishers use congestion control BLOCK."""
-    return rel.startswith("pace/") or rel.endswith(_MUST_ARRIVE_SUFFIXES)
+    """True for keys whose publishers use congestion control BLOCK (registry's delivery); a key
+    the registry does not know is droppable."""
+    from bus_schema import registry  # noqa: PLC0415  (the registry imports this module)
+
+    entry = registry.lookup(rel)
+    return entry is not None and entry.must_arrive
 
 
 def absolute(relative: str, namespace: str = DEFAULT_NAMESPACE) -> str:

@@ -1,13 +1,23 @@
 """`auro chaos`: a whole mission while processes are killed with SIGKILL at random (seeded) times.
 
-The mission runs exactly as `auro up` runs it (same Procfile, same runner); a chaos task watches
-sim time on the runner's bus and, at each planned kill time, SIGKILLs the process group of one
-victim (the router or any service; never the simulator, whose exit ends the mission). Each kill
-is measured from the runner's own records (`Child.restart_times`): the wall time from the kill
-to the new process's start, and until its liveliness token is back on the bus. At the end the
-outputs are checked: log.csv monotone (counter contiguous, sim time, counts and values never
-decreasing), no item-log tick missing, the last row equal to the last ItemLog and to ground
-truth, and `rerun rrd verify` on the recording.
+The mission runs exactly as `auro up` runs it (same Procfile, same runner, `--strategy fleet` by
+default); a chaos task watches sim time on the runner's bus and, at each planned kill time,
+SIGKILLs the process group of one victim (the router or any service: world_model, controllers,
+nav planners, pose services, logger, recorder, item assessment, random goal; never the
+simulator, whose exit ends the mission). Each kill is measured from the runner's own records
+(`Child.restart_times`): the wall time from the kill to the new process's start, and until its
+liveliness token is back on the bus.
+
+While it runs, every `{robot}/fleet/state`, `world/items` and `sim/truth` goes through a
+`ClaimAudit`: a double claim (two robots claiming one track id, or tracks of one true item)
+counts against the run unless it falls inside a restart's settle window (from the kill until
+`settle` sim seconds after the victim is back on the bus). Every ItemLog the simulator publishes
+is recorded too (subscription with history, gaps filled from `sim/item_log_history`), and each
+must have its row in log.csv with the same figures. At the end: log.csv monotone (counter
+contiguous, sim time, counts and values never decreasing), no item-log tick missing, the last
+row equal to the last ItemLog and to ground truth, `summary.json`'s referee block (when the
+simulator provides one) without violations, and `rerun rrd verify` on the recording. The score
+is set beside a clean run of the same seed (run first, or reused with `--clean DIR`).
 """
 
 from __future__ import annotations
@@ -27,16 +37,17 @@ import sys
 import time
 from collections import Counter
 from collections.abc import Awaitable, Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 from bus_schema import keys
-from bus_schema.bus import Alive, Bus, Envelope
-from bus_schema.messages import SimTruth
+from bus_schema.bus import Alive, Bus, Envelope, QueryError, QueryTimeout
+from bus_schema.messages import FleetState, ItemLog, ItemLogHistory, ItemLogHistoryRequest, SimTruth, WorldItems
 from bus_schema.world import ITEM_RULE_PERIOD, MAX_ROBOTS, robot_ids
 from bus_schema.zconfig import DEFAULT_PORT
 from deploy import procfile
+from deploy.claim_audit import ClaimAudit, DoubleClaim
 from deploy.progress import MissionMonitor
 from deploy.runner import ROUTER, SIMULATOR, Child, Runner, RunnerConfig, RunResult, port_free
 
@@ -44,6 +55,12 @@ log = logging.getLogger("auro.chaos")
 
 RECOVERY_TIMEOUT = 60.0  # [s] wall for a killed process to be back on the bus before moving on
 POLL = 0.02  # [s] wall between looks at sim time
+DEFAULT_STRATEGY = "fleet"  # as `auro up`
+# [sim s] after a victim is back on the bus, within which a double claim is put down to the
+# restart: the controller's map_stale (1.5 s) and claim_timeout (1 s) plus a state period, with
+# room for a restarted world model's first grants.
+SETTLE = 5.0
+ITEM_LOG_HISTORY = 100_000  # item logs the chaos subscription asks the simulator's cache for
 
 
 @dataclass(frozen=True)
@@ -64,6 +81,8 @@ class ChaosOptions:
     procfile: Path = procfile.DEFAULT_PROCFILE
     namespace: str = keys.DEFAULT_NAMESPACE
     verify_recording: bool = True
+    strategy: str = DEFAULT_STRATEGY
+    settle: float = SETTLE  # [sim s] see SETTLE
 
 
 @dataclass
@@ -74,6 +93,7 @@ class Kill:
     wall: float = math.nan  # time.monotonic() of the SIGKILL [s]
     restart_latency: float | None = None  # [s] wall from the kill to the new process's start
     back_on_bus: float | None = None  # [s] wall from the kill to its liveliness token being back
+    back_sim_time: float | None = None  # [sim s] when its token was back
     pid: int = 0
 
     @property
@@ -96,6 +116,35 @@ class LogCheck:
 
 
 @dataclass
+class SimLogCheck:
+    """log.csv against the ItemLogs the simulator published (recorded by chaos on its own
+    subscription, not the logger's): every one must have its row, with the same figures."""
+
+    sim_item_logs: int = 0  # distinct item-log ticks recorded from the simulator
+    ticks_unrecorded: int = 0  # ticks 0..end of which chaos holds no simulator ItemLog (its own gap)
+    rows_missing: int = 0  # simulator ItemLogs with no log.csv row at their tick
+    rows_differ: int = 0  # rows whose counts or values differ from the simulator's ItemLog
+    rows_unexplained: int = 0  # log.csv rows at a tick the simulator never published
+    first_problem: str = ""
+
+    @property
+    def ok(self) -> bool:
+        gaps = self.ticks_unrecorded or self.rows_missing or self.rows_differ or self.rows_unexplained
+        return self.sim_item_logs > 0 and not gaps
+
+
+@dataclass
+class ClaimCheck:
+    """Double claims over the run: those inside a restart's settle window, and the rest."""
+
+    settle: float  # [sim s]
+    checks: int = 0  # world-model stamps evaluated
+    claims_seen: int = 0
+    settling: list[DoubleClaim] = field(default_factory=list)
+    settled: list[DoubleClaim] = field(default_factory=list)  # outside every settle window: a failure
+
+
+@dataclass
 class ChaosReport:
     kills: list[Kill]
     result: RunResult
@@ -107,33 +156,86 @@ class ChaosReport:
     restarts: dict[str, int]
     # [m] per robot in ground truth after the last kill of a robot's process (else the last kill)
     travelled_after_last_kill: dict[str, float] = field(default_factory=dict)
+    strategy: str = DEFAULT_STRATEGY
+    seed: int = 0
+    robots: int = 1
+    duration: float = 0.0  # [sim s] asked for
+    sim_log: SimLogCheck = field(default_factory=SimLogCheck)
+    claims: ClaimCheck = field(default_factory=lambda: ClaimCheck(SETTLE))
+    referee_present: bool = False  # summary.json has a referee block
+    referee_violations: int | None = None  # its violations (None: no block, or unreadable)
+    referee_note: str = ""
+    clean_score: int | None = None  # a clean run of the same seed, robots, duration and strategy
+    clean_source: str = ""
+
+    @property
+    def score_ratio(self) -> float | None:
+        """Score over the clean run's (None without a clean run or when it scored 0)."""
+        if self.clean_score is None or self.clean_score == 0:
+            return None
+        return round(self.score / self.clean_score, 3)
 
     @property
     def ok(self) -> bool:
-        """Mission complete, every kill survived, log.csv sound and equal to ground truth."""
+        """Mission complete, every kill survived, log.csv sound and equal to the simulator's item
+        logs and ground truth, no double claim once settled, no referee violation."""
         return (
             self.result.exit_code == 0
             and all(k.survived for k in self.kills)
             and self.log.counter_contiguous
             and self.log.monotone
             and self.log.rows_lost == 0
+            and self.sim_log.ok
             and self.log.final.get("total_value") == self.score == self.truth_score
+            and not self.claims.settled
+            and (not self.referee_present or self.referee_violations == 0)
             and self.recording_valid is not False
         )
+
+    def problems(self) -> list[str]:
+        out = list(self.log.problems)
+        if self.sim_log.first_problem:
+            out.append(self.sim_log.first_problem)
+        if self.claims.settled:
+            first = self.claims.settled[0]
+            out.append(f"{len(self.claims.settled)} double claim(s) after settling, first {first}")
+        if self.referee_present and self.referee_violations != 0:
+            out.append(self.referee_note)
+        return out
 
     def as_dict(self) -> dict[str, Any]:
         return {
             "ok": self.ok,
+            "strategy": self.strategy,
+            "seed": self.seed,
+            "robots": self.robots,
+            "duration": self.duration,
             "exit_code": self.result.exit_code,
             "exit_reason": self.result.reason,
             "sim_seconds": round(self.sim_seconds, 3),
             "score": self.score,
             "truth_score": self.truth_score,
+            "clean_score": self.clean_score,
+            "clean_source": self.clean_source,
+            "score_ratio": self.score_ratio,
             "kills": [asdict(k) | {"survived": k.survived} for k in self.kills],
             "log_csv": asdict(self.log),
+            "log_csv_vs_simulator": asdict(self.sim_log),
+            "claims": {
+                "settle": self.claims.settle,
+                "checks": self.claims.checks,
+                "claims_seen": self.claims.claims_seen,
+                "double_claims_settling": len(self.claims.settling),
+                "double_claims_settled": len(self.claims.settled),
+                "settled": [asdict(d) for d in self.claims.settled[:20]],
+                "settling": [asdict(d) for d in self.claims.settling[:20]],
+            },
+            "referee_violations": self.referee_violations,
+            "referee_note": self.referee_note,
             "recording_valid": self.recording_valid,
             "restarts": self.restarts,
             "travelled_after_last_kill": self.travelled_after_last_kill,
+            "problems": self.problems(),
         }
 
 
@@ -180,6 +282,56 @@ def check_log(path: Path, sim_seconds: float) -> LogCheck:
     return check
 
 
+def check_against_simulator(path: Path, sim_logs: dict[int, ItemLog], sim_seconds: float) -> SimLogCheck:
+    """Compare log.csv row by row with the simulator's own ItemLogs, keyed by item-log tick."""
+    check = SimLogCheck(sim_item_logs=len(sim_logs))
+    ticks = round(sim_seconds / ITEM_RULE_PERIOD)
+    check.ticks_unrecorded = sum(1 for k in range(ticks + 1) if k not in sim_logs)
+    if check.ticks_unrecorded:
+        check.first_problem = f"chaos recorded no simulator ItemLog for {check.ticks_unrecorded} tick(s)"
+    rows: dict[int, list[int]] = {}
+    if path.exists():
+        with path.open(newline="") as f:
+            for r in csv.DictReader(f):
+                try:
+                    rows.setdefault(round(float(r["sim_time"]) / ITEM_RULE_PERIOD), [int(r[c]) for c in _COLUMNS])
+                except (KeyError, TypeError, ValueError):
+                    continue  # check_log reports unreadable rows
+    for tick, msg in sorted(sim_logs.items()):
+        want = [getattr(msg, c) for c in _COLUMNS]
+        got = rows.get(tick)
+        if got is None:
+            check.rows_missing += 1
+        elif got != want:
+            check.rows_differ += 1
+            check.first_problem = check.first_problem or f"row at sim {msg.stamp:g} s is {got}, simulator {want}"
+    check.rows_unexplained = sum(1 for tick in rows if tick not in sim_logs)
+    if check.rows_missing and not check.first_problem:
+        check.first_problem = f"{check.rows_missing} simulator item log(s) have no row in log.csv"
+    if check.rows_unexplained and not check.first_problem:
+        check.first_problem = f"{check.rows_unexplained} row(s) at ticks the simulator never published"
+    return check
+
+
+def referee_violations(summary: dict[str, Any]) -> tuple[bool, int | None, str]:
+    """(block present, violations or None when unreadable, note) from summary.json's `referee`
+    block; violations may be a count, or a list or a mapping of counts."""
+    referee = summary.get("referee")
+    if referee is None:
+        return False, None, "summary.json has no referee block (no referee in this build): rule violations not checked"
+    raw = referee.get("violations") if isinstance(referee, dict) else None
+    count: int | None = None
+    if isinstance(raw, int) and not isinstance(raw, bool) and raw >= 0:
+        count = raw
+    elif isinstance(raw, list):
+        count = len(raw)
+    elif isinstance(raw, dict) and all(isinstance(v, int) and not isinstance(v, bool) for v in raw.values()):
+        count = sum(raw.values())
+    if count is None:
+        return True, None, f"summary.json's referee block has no readable violations: {referee!r:.200}"
+    return True, count, f"referee: {count} violation(s)"
+
+
 def verify_recording(path: Path) -> bool:
     """`rerun rrd verify` on `path`."""
     if not path.exists():
@@ -217,6 +369,9 @@ class Chaos:
         self.alive: Alive | None = None
         self.truth: SimTruth | None = None
         self.trail: list[tuple[float, dict[str, tuple[float, float]]]] = []  # ground truth, 10 Hz
+        self.audit = ClaimAudit()
+        self.sim_logs: dict[int, ItemLog] = {}  # item-log tick -> the simulator's ItemLog
+        self.bus: Bus | None = None
 
     def travelled_since(self, stamp: float) -> dict[str, float]:
         """Path length [m] of each robot in ground truth from sim time `stamp` to the end."""
@@ -231,14 +386,61 @@ class Chaos:
         return {r: round(d, 3) for r, d in distance.items()}
 
     def attach(self, bus: Bus) -> None:
+        self.bus = bus
         self.monitor.attach(bus)
         self.alive = bus.alive(keys.ALL_ALIVE)
 
         def on_truth(env: Envelope[SimTruth]) -> None:
             self.truth = env.msg
             self.trail.append((env.msg.stamp, {r.robot_id: (r.x, r.y) for r in env.msg.robots}))
+            self.audit.on_truth(env.msg)
 
         bus.latest(keys.SIM_TRUTH, SimTruth).on_update.append(on_truth)
+        # `latest` runs its callbacks on every sample: nothing is skipped here.
+        bus.latest(keys.ALL_FLEET_STATES, FleetState).on_update.append(lambda env: self.audit.on_fleet_state(env.msg))
+        bus.latest(keys.WORLD_ITEMS, WorldItems).on_update.append(lambda env: self.audit.on_world(env.msg))
+        self.item_logs = bus.reliable(keys.ITEM_LOG, ItemLog, maxsize=ITEM_LOG_HISTORY, history=ITEM_LOG_HISTORY)
+
+    def record_item_logs(self) -> None:
+        """Move the simulator's ItemLogs received so far into `sim_logs`."""
+        while (env := self.item_logs.get_nowait()) is not None:
+            self.sim_logs[round(env.msg.stamp / ITEM_RULE_PERIOD)] = env.msg
+
+    async def fill_gaps(self) -> None:
+        """Ask the simulator's `sim/item_log_history` for the ItemLogs chaos's own subscription
+        missed (the router was away): the record the rows are compared with must be whole."""
+        self.record_item_logs()
+        if not self.sim_logs or self.bus is None:
+            return
+        newest = max(self.sim_logs)
+        missing = next((k for k in range(newest) if k not in self.sim_logs), None)
+        if missing is None:
+            return
+        # Stamps are never negative, so a missing tick 0 can only come from the subscription's history.
+        after = self.sim_logs[missing - 1].stamp if missing else 0.0
+        more = True
+        while more:
+            try:
+                reply = await self.bus.query(keys.SIM_ITEM_LOG_HISTORY, ItemLogHistoryRequest(after=after), ItemLogHistory)
+            except (QueryTimeout, QueryError) as exc:  # ask again at the next look
+                log.info("chaos: item log history not available yet: %s", exc)
+                return
+            for msg in reply.items:
+                self.sim_logs.setdefault(round(msg.stamp / ITEM_RULE_PERIOD), msg)
+            more = reply.more and bool(reply.items)
+            if reply.items:
+                after = reply.items[-1].stamp
+
+    async def observe(self) -> None:
+        """Feed the claim audit and the item-log record for the whole mission."""
+        next_fill = 0.0
+        while True:
+            await asyncio.sleep(0.2)
+            self.audit.advance()
+            self.record_item_logs()
+            if self.monitor.sim_time >= next_fill:
+                await self.fill_gaps()
+                next_fill = self.monitor.sim_time + 5.0
 
     def _child(self, name: str) -> Child:
         for child in self.runner.children:
@@ -304,6 +506,7 @@ class Chaos:
                 kill.restart_latency = round(child.restart_times[restarts_before][1] - kill.wall, 3)
             if kill.restart_latency is not None and self._back(kill.process):
                 kill.back_on_bus = round(time.monotonic() - kill.wall, 3)
+                kill.back_sim_time = round(self.monitor.sim_time, 3)
                 break
             await asyncio.sleep(POLL)
         log.warning(
@@ -316,6 +519,7 @@ async def run_chaos(options: ChaosOptions, extra: Callable[[Bus, Chaos], Awaitab
     """Run one mission with the planned kills; returns what happened. `extra(bus, chaos)`, if
     given, runs alongside on the runner's bus (a fuzzer, a test's probe; `chaos.runner` and
     `chaos.monitor` give the processes and sim time) and is cancelled at the end."""
+    check_strategy(options.strategy)
     out = options.out.expanduser().resolve()
     out.mkdir(parents=True, exist_ok=True)
     from deploy.cli import clean_outputs  # noqa: PLC0415  (deploy.cli imports this module lazily)
@@ -323,7 +527,7 @@ async def run_chaos(options: ChaosOptions, extra: Callable[[Bus, Chaos], Awaitab
     clean_outputs(out)
     params = {
         "robots": str(options.robots), "seed": str(options.seed), "duration": f"{options.duration:g}",
-        "speed": options.speed, "camera": "fast", "strategy": "seed", "out": str(out), "obstacles_flag": "",
+        "speed": options.speed, "camera": "fast", "strategy": options.strategy, "out": str(out), "obstacles_flag": "",
         "sim_extra": "",
     }  # fmt: skip
     specs = procfile.expand(procfile.load(options.procfile), params, robot_ids(options.robots))
@@ -347,6 +551,7 @@ async def run_chaos(options: ChaosOptions, extra: Callable[[Bus, Chaos], Awaitab
     runner = Runner(specs, config, on_bus=attach)
     chaos = Chaos(runner, monitor, kills)
     chaos_task = asyncio.create_task(chaos.run())
+    observer = asyncio.create_task(chaos.observe())
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, runner.request_stop, "interrupted", f"chaos received {sig.name}")
@@ -355,13 +560,24 @@ async def run_chaos(options: ChaosOptions, extra: Callable[[Bus, Chaos], Awaitab
     finally:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.remove_signal_handler(sig)
-        tasks: list[asyncio.Future[Any]] = [chaos_task, *extra_tasks]
+        tasks: list[asyncio.Future[Any]] = [chaos_task, observer, *extra_tasks]
         for task in tasks:
             task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await task
     sim_seconds = monitor.sim_time
     injected = [k for k in kills if not math.isnan(k.wall)]
+    chaos.record_item_logs()
+    chaos.audit.advance(final=True)
+    claims = ClaimCheck(options.settle, checks=chaos.audit.checks, claims_seen=chaos.audit.claims_seen)
+    windows = [(k.sim_time, (k.back_sim_time if k.back_sim_time is not None else math.inf) + options.settle) for k in injected]
+    for double in chaos.audit.found:
+        settling = any(lo <= double.stamp <= hi for lo, hi in windows)
+        (claims.settling if settling else claims.settled).append(double)
+    summary = write_summary(options, result, monitor, out)
+    present, violations, note = referee_violations(summary)
+    if not present or violations is None:
+        log.warning("chaos: %s", note)
     report = ChaosReport(
         kills=injected,
         result=result,
@@ -372,11 +588,80 @@ async def run_chaos(options: ChaosOptions, extra: Callable[[Bus, Chaos], Awaitab
         recording_valid=await asyncio.to_thread(verify_recording, out / "recording.rrd") if options.verify_recording else None,
         restarts=result.restarts,
         travelled_after_last_kill=chaos.travelled_since(_last_robot_kill(injected)),
+        strategy=options.strategy,
+        seed=options.seed,
+        robots=options.robots,
+        duration=options.duration,
+        sim_log=check_against_simulator(out / "log.csv", chaos.sim_logs, sim_seconds),
+        claims=claims,
+        referee_present=present,
+        referee_violations=violations,
+        referee_note=note,
     )
     if len(injected) < len(kills):
         log.warning("chaos: only %d of %d kills were injected before the mission ended", len(injected), len(kills))
     (out / "chaos.json").write_text(json.dumps(report.as_dict(), indent=2) + "\n", encoding="utf-8")
     return report
+
+
+def check_strategy(strategy: str) -> None:
+    """Refuse a strategy the controller does not know (ValueError naming the known ones)."""
+    from deploy.strategies import installed_strategies  # noqa: PLC0415  (asks the controller's command line)
+
+    known = installed_strategies()
+    if known and strategy not in known:
+        raise ValueError(f"--strategy must be one of {', '.join(known)}, got {strategy!r}")
+
+
+def write_summary(options: ChaosOptions, result: RunResult, monitor: MissionMonitor, out: Path) -> dict[str, Any]:
+    """summary.json as `auro up` writes it (so whatever `auro up` reports, a referee block
+    included, a chaos run reports too); returns it."""
+    from deploy.cli import build_summary  # noqa: PLC0415  (see run_chaos)
+
+    args = argparse.Namespace(
+        robots=options.robots, seed=options.seed, duration=options.duration, speed=options.speed,
+        strategy=options.strategy, camera="fast", no_obstacles=False, odom_noise=None, lockstep=False, port=options.port,
+    )  # fmt: skip
+    summary = build_summary(args, result, monitor, [], out)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    return summary
+
+
+def load_clean(path: Path, options: ChaosOptions) -> int:
+    """The score of a clean run in `path` (its summary.json), refusing one of another mission."""
+    summary_path = path / "summary.json" if path.is_dir() else path
+    try:
+        summary = json.loads(summary_path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"--clean: cannot read {summary_path}: {exc}") from exc
+    want = {"seed": options.seed, "robots": options.robots, "duration": options.duration, "strategy": options.strategy}
+    differ = {k: summary.get(k) for k, v in want.items() if summary.get(k) != v}
+    if differ:
+        raise ValueError(f"--clean: {summary_path} is another mission: {differ}, this one {want}")
+    if summary.get("exit_code") != 0 or any((summary.get("restarts") or {}).values()):
+        raise ValueError(f"--clean: {summary_path} is not a clean complete run (exit code or restarts)")
+    return int(summary["score"])
+
+
+async def run_with_clean(options: ChaosOptions, clean: Path | None = None) -> tuple[ChaosReport, ChaosReport | None]:
+    """The chaos run beside a clean one of the same mission: the clean run goes first into
+    OUT/clean (no kills), unless `clean` names a finished one to reuse. Returns both reports
+    (the clean one is None when reused)."""
+    clean_report = None
+    if clean is not None:
+        clean_score, source = load_clean(clean, options), str(clean)
+    else:
+        check_strategy(options.strategy)
+        clean_dir = options.out / "clean"
+        clean_report = await run_chaos(replace(options, out=clean_dir, kills=0, victims=None, verify_recording=False))
+        if clean_report.result.exit_code != 0:
+            raise RuntimeError(f"the clean run failed: {clean_report.result.reason} {clean_report.result.detail}")
+        clean_score, source = clean_report.score, str(clean_dir)
+    report = await run_chaos(options)
+    report.clean_score, report.clean_source = clean_score, source
+    path = options.out.expanduser().resolve() / "chaos.json"
+    path.write_text(json.dumps(report.as_dict(), indent=2) + "\n", encoding="utf-8")
+    return report, clean_report
 
 
 def _last_robot_kill(kills: Sequence[Kill]) -> float:
@@ -388,17 +673,27 @@ def format_report(report: ChaosReport, planned: int) -> str:
     lines = [f"{'process':<22} {'sim s':>7} {'restart s':>10} {'on bus s':>9}"]
     for k in report.kills:
         lines.append(f"{k.process:<22} {k.sim_time:>7.2f} {k.restart_latency!s:>10} {k.back_on_bus!s:>9}")
-    lg = report.log
+    lg, sl, cl = report.log, report.sim_log, report.claims
+    clean = "no clean run" if report.clean_score is None else (
+        f"clean run {report.clean_score} ({report.clean_source}), ratio {report.score_ratio}, "
+        f"difference {report.score - report.clean_score:+d}"
+    )  # fmt: skip
     lines += [
         f"kills: {len(report.kills)} of {planned} injected, {sum(k.survived for k in report.kills)} survived",
-        f"mission: {report.result.reason} at sim {report.sim_seconds:g} s; "
-        f"score {report.score} (ground truth {report.truth_score})",
+        f"mission: {report.strategy} strategy, {report.robots} robot(s), seed {report.seed}; "
+        f"{report.result.reason} at sim {report.sim_seconds:g} s",
+        f"score: chaos {report.score} (ground truth {report.truth_score}); {clean}",
         f"log.csv: {lg.rows} rows, counter contiguous {lg.counter_contiguous}, monotone {lg.monotone}, "
         f"rows lost {lg.rows_lost} of {lg.ticks_expected} ticks, final total {lg.final.get('total_value')}",
+        f"log.csv vs the simulator's {sl.sim_item_logs} item logs: {sl.rows_missing} missing, {sl.rows_differ} differ, "
+        f"{sl.rows_unexplained} unexplained, {sl.ticks_unrecorded} tick(s) unrecorded",
+        f"claims: {cl.claims_seen} over {cl.checks} maps; double claims {len(cl.settled)} settled, "
+        f"{len(cl.settling)} within {cl.settle:g} sim s of a restart",
+        report.referee_note,
         f"recording valid: {report.recording_valid}",
         f"restarts: {', '.join(f'{k} {v}' for k, v in report.restarts.items() if v) or 'none'}",
         f"travelled after the last kill [m]: {report.travelled_after_last_kill}",
-        "chaos: OK" if report.ok else "chaos: FAILED " + "; ".join(lg.problems),
+        "chaos: OK" if report.ok else "chaos: FAILED " + "; ".join(report.problems()),
     ]
     return "\n".join(lines)
 
@@ -422,6 +717,15 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--out", type=Path, default=Path("out-chaos"), help="output folder (default %(default)s)")
     p.add_argument("--port", type=_port, default=DEFAULT_PORT, help="router port on 127.0.0.1 (default %(default)s)")
     p.add_argument("--victims", help="comma-separated victims in order (default: random among router and services)")
+    p.add_argument(
+        "--strategy", default=DEFAULT_STRATEGY, help="controller strategy, as `auro up` (default %(default)s)"
+    )
+    p.add_argument(
+        "--clean", type=Path, default=None,
+        help="a finished clean run of the same mission (folder or summary.json) to compare the score with; "
+        "default: run one first into OUT/clean",
+    )  # fmt: skip
+    p.add_argument("--no-clean", action="store_true", help="no clean run: the score is not compared")
     p.set_defaults(func=cmd_chaos, subparser=p)
 
 
@@ -438,15 +742,27 @@ def cmd_chaos(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     victims = tuple(v.strip() for v in args.victims.split(",") if v.strip()) if args.victims else None
     if victims is not None and SIMULATOR in victims:
         parser.error("--victims: the simulator is never killed (its exit ends the mission)")
+    try:
+        check_strategy(args.strategy)
+    except ValueError as exc:
+        parser.error(str(exc))
+    if args.clean is not None and args.no_clean:
+        parser.error("--clean and --no-clean exclude each other")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)-7s %(name)s | %(message)s", datefmt="%H:%M:%S")
     options = ChaosOptions(
         out=args.out, duration=args.duration, kills=args.kills, robots=args.robots, seed=args.seed, port=args.port,
-        victims=victims, namespace=os.environ.get("AURO_NAMESPACE", keys.DEFAULT_NAMESPACE),
+        victims=victims, namespace=os.environ.get("AURO_NAMESPACE", keys.DEFAULT_NAMESPACE), strategy=args.strategy,
     )  # fmt: skip
     try:
-        report = asyncio.run(run_chaos(options))
+        if args.no_clean:
+            report = asyncio.run(run_chaos(options))
+        else:
+            report, _ = asyncio.run(run_with_clean(options, args.clean))
     except ValueError as exc:
         parser.error(str(exc))
+    except RuntimeError as exc:
+        print(f"auro chaos: {exc}", file=sys.stderr)  # noqa: T201
+        return 1
     print(format_report(report, args.kills))  # noqa: T201  (the command's output)
     print(f"report: {args.out / 'chaos.json'}")  # noqa: T201
     return 0 if report.ok else 1

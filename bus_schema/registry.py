@@ -1,0 +1,221 @@
+"""The bus's one registry: every key expression with its message type, delivery and parties.
+
+Each entry names a key once, as a template relative to the namespace (`{robot}/cmd_vel`), with
+the pydantic type of its payload (of its request and reply, for a queryable), whether it is
+per robot, its delivery (must-arrive: congestion control BLOCK on a reliable link; droppable:
+zenoh's default DROP) and who publishes and reads it. The QoS of every publisher
+(`keys.must_arrive`), the fuzzer's targets and the README's bus table derive from it.
+"""
+
+from __future__ import annotations
+
+import functools
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass
+from enum import StrEnum
+
+import zenoh
+from pydantic import BaseModel
+
+from bus_schema import keys
+from bus_schema import messages as m
+
+
+class Kind(StrEnum):
+    TOPIC = "topic"  # put / subscribe
+    QUERYABLE = "queryable"  # get / reply, a ROS service or an action's goal and cancel
+    TOKEN = "token"  # zenoh liveliness token: presence, no payload
+
+
+class Delivery(StrEnum):
+    MUST_ARRIVE = "must-arrive"  # congestion control BLOCK, reliable: an event that must not be lost
+    DROPPABLE = "droppable"  # congestion control DROP: a stream whose next sample supersedes this one
+    KEPT = "must-arrive, kept"  # BLOCK, and the publisher caches samples for late or reconnecting readers
+
+
+@dataclass(frozen=True)
+class Entry:
+    """One key of the bus. `key` is relative to the namespace; `{robot}` stands for a robot id,
+    `{participant}` for a paced process's name, `{process}` for any process's name."""
+
+    key: str
+    kind: Kind
+    message: type[BaseModel] | None  # the payload of a topic, the request of a queryable
+    description: str
+    publishers: tuple[str, ...]  # process kinds that put it (serve it, for a queryable)
+    readers: tuple[str, ...]  # process kinds that subscribe to it (query it)
+    delivery: Delivery = Delivery.DROPPABLE
+    reply: type[BaseModel] | None = None  # a queryable's answer; errors are `ServiceError`
+    tick_output: bool = False  # published by a paced control loop at its ticks (see `keys.tick_output`)
+
+    @property
+    def per_robot(self) -> bool:
+        return "{robot}" in self.key
+
+    @property
+    def must_arrive(self) -> bool:
+        return self.delivery is not Delivery.DROPPABLE
+
+    @property
+    def pattern(self) -> str:
+        """The key with each `{...}` placeholder as `*` (one chunk), for matching."""
+        return re.sub(r"\{[a-z]+\}", "*", self.key)
+
+    def instance(self, **params: str) -> str:
+        """The concrete key, e.g. `entry.instance(robot="robot1")`."""
+        return self.key.format(**params)
+
+
+_SIM = ("simulator",)
+_ALL = ("all",)
+
+ENTRIES: tuple[Entry, ...] = (
+    # --- world and sim ---------------------------------------------------------------------
+    Entry(keys.CLOCK, Kind.TOPIC, m.Clock, "sim time, at the stamps the paced loops sleep until", _SIM, _ALL,
+          Delivery.MUST_ARRIVE),
+    Entry("pace/{participant}", Kind.TOPIC, m.PaceAck, "a paced loop's ack: the sim time it waits for",
+          ("controller", "nav_planner", "pose", "world_model"), _SIM, Delivery.MUST_ARRIVE),
+    Entry(keys.ESTOP, Kind.TOPIC, m.EStop, "emergency stop engaged / released", ("auro estop",),
+          ("simulator", "nav_planner"), Delivery.MUST_ARRIVE),
+    Entry(keys.ITEM_HOLDERS, Kind.TOPIC, m.ItemHolders, "per robot: holding, colour, value", _SIM,
+          ("controller", "world_model"), Delivery.MUST_ARRIVE),
+    Entry(keys.ITEM_LOG, Kind.TOPIC, m.ItemLog, "cumulative delivered counts and values per colour", _SIM,
+          ("logger", "recorder", "auro up"), Delivery.KEPT),
+    Entry(keys.SIM_TRUTH, Kind.TOPIC, m.SimTruth, "ground truth: robot poses, items, holders (never read by robot logic)",
+          _SIM, ("recorder", "controller (oracle)", "auro chaos")),
+    Entry(keys.SIM_MISSION, Kind.TOPIC, m.MissionInfo, "what is being run: robots, seed, duration, camera", _SIM,
+          ("controller (oracle)",), Delivery.MUST_ARRIVE),
+    Entry(keys.SIM_ITEM_LOG_HISTORY, Kind.QUERYABLE, m.ItemLogHistoryRequest,
+          "item logs after a sim time, for a restarted logger's gap", _SIM, ("logger",), reply=m.ItemLogHistory),
+    Entry(keys.SVC_ITEM_ASSESSMENT, Kind.QUERYABLE, m.ItemAssessmentRequest, "the report's Item Assessment service",
+          ("item_assessment",), ("controller",), reply=m.ItemAssessmentReply),
+    Entry(keys.SVC_RANDOM_GOAL, Kind.QUERYABLE, m.RandomGoalRequest, "the report's Random Goal service",
+          ("random_goal",), ("controller",), reply=m.RandomGoalReply),
+    # --- per robot -------------------------------------------------------------------------
+    Entry("{robot}/cmd_vel", Kind.TOPIC, m.Twist, "linear x [m/s], angular z [rad/s]; the simulator clamps",
+          ("nav_planner",), _SIM),
+    Entry("{robot}/odom", Kind.TOPIC, m.Odometry, "odom-frame pose and twist", _SIM, ("pose", "nav_planner")),
+    Entry("{robot}/scan", Kind.TOPIC, m.LaserScan, "laser scan", _SIM, ("nav_planner", "pose", "recorder")),
+    Entry("{robot}/items", Kind.TOPIC, m.ItemList, "camera detections", _SIM, ("controller", "world_model", "recorder")),
+    Entry("{robot}/camera", Kind.TOPIC, m.CameraFrame, "rendered camera image (render mode)", _SIM, ("recorder",)),
+    Entry("{robot}/pose", Kind.TOPIC, m.RobotPose, "map-frame pose (the report's robot_position)", ("pose",),
+          ("controller", "nav_planner", "world_model", "recorder")),
+    Entry("{robot}/state", Kind.TOPIC, m.FsmState, "FSM state and transitions", ("controller",), ("recorder",),
+          Delivery.MUST_ARRIVE),
+    Entry("{robot}/nav/goal", Kind.QUERYABLE, m.NavGoal, "NavigateToPose goal, with optional soft keep-out discs",
+          ("nav_planner",), ("controller",), reply=m.NavGoalResponse),
+    Entry("{robot}/nav/cancel", Kind.QUERYABLE, m.NavCancel, "cancel the active (or a named) goal", ("nav_planner",),
+          ("controller",), reply=m.NavCancelResponse),
+    Entry("{robot}/nav/feedback", Kind.TOPIC, m.NavFeedback, "goal progress: distance and time remaining, recoveries",
+          ("nav_planner",), ("controller",), tick_output=True),
+    Entry("{robot}/nav/status", Kind.TOPIC, m.NavStatus, "goal result: ACTIVE, SUCCEEDED, ABORTED, CANCELED with a reason",
+          ("nav_planner",), ("controller", "recorder"), Delivery.MUST_ARRIVE, tick_output=True),
+    Entry("{robot}/nav/plan", Kind.TOPIC, m.NavPlan, "the planned path", ("nav_planner",), ("controller", "recorder"),
+          tick_output=True),
+    # --- fleet strategy ----------------------------------------------------------------------
+    Entry(keys.WORLD_ITEMS, Kind.TOPIC, m.WorldItems, "the fused item map with claims", ("world_model",), ("controller",),
+          tick_output=True),
+    Entry(keys.WORLD_COVERAGE, Kind.TOPIC, m.WorldCoverage, "when each cell of the floor was last seen", ("world_model",),
+          ("controller",), tick_output=True),
+    Entry("{robot}/fleet/state", Kind.TOPIC, m.FleetState, "a robot's intent and claims", ("controller",),
+          ("world_model", "controller"), Delivery.MUST_ARRIVE, tick_output=True),
+    # --- presence ----------------------------------------------------------------------------
+    Entry("alive/{process}", Kind.TOKEN, None, "liveliness of each process", _ALL, ("auro up", "simulator")),
+    Entry("alive/pace/{participant}", Kind.TOKEN, None, "a paced loop drives sim time", ("controller", "nav_planner",
+          "pose", "world_model"), _SIM),
+    Entry("alive/pace_input/{participant}", Kind.TOKEN, None, "a paced participant driven by inputs (acks each one)",
+          ("pose",), _SIM),
+)  # fmt: skip
+
+BY_KEY: dict[str, Entry] = {e.key: e for e in ENTRIES}
+
+
+def topics() -> list[Entry]:
+    return [e for e in ENTRIES if e.kind is Kind.TOPIC]
+
+
+def queryables() -> list[Entry]:
+    return [e for e in ENTRIES if e.kind is Kind.QUERYABLE]
+
+
+@functools.cache
+def _exprs() -> list[tuple[Entry, zenoh.KeyExpr]]:
+    # Fixed keys before templates, so that `world/items` is not taken for `{robot}/items`.
+    ordered = sorted(ENTRIES, key=lambda e: "{" in e.key)
+    return [(e, zenoh.KeyExpr(keys.absolute(e.pattern))) for e in ordered]
+
+
+ROBOT_ID = r"robot[1-9][0-9]?"  # as `messages.RobotId` (tests check that they agree)
+_PLACEHOLDERS = {"robot": ROBOT_ID, "participant": r"[A-Za-z0-9_.\-]+", "process": r"[A-Za-z0-9_.\-]+"}
+
+
+@functools.cache
+def _regexes() -> list[tuple[Entry, re.Pattern[str]]]:
+    out = []
+    for entry, _ in _exprs():
+        parts = re.split(r"\{([a-z]+)\}", entry.key)  # literal, name, literal, ...
+        body = "".join(re.escape(p) if i % 2 == 0 else f"(?:{_PLACEHOLDERS[p]})" for i, p in enumerate(parts))
+        out.append((entry, re.compile(f"^{body}$")))
+    return out
+
+
+@functools.cache
+def lookup(rel: str) -> Entry | None:
+    """The entry of a concrete relative key (`robot1/odom` -> `{robot}/odom`), or None; a
+    `{robot}` chunk must be a robot id (`sim/state` is no robot's state)."""
+    for entry, regex in _regexes():
+        if regex.match(rel):
+            return entry
+    return None
+
+
+@functools.cache
+def matching(rel: str) -> tuple[Entry, ...]:
+    """The entries whose keys intersect a key or a subscription pattern (`*/pose`)."""
+    expr = zenoh.KeyExpr(keys.absolute(rel))
+    return tuple(entry for entry, pattern in _exprs() if pattern.intersects(expr))
+
+
+def paced_participants(robots: Sequence[str]) -> list[str]:
+    """The names of the paced participants of a mission: `{kind}-{robot}` per robot for robot
+    processes, the kind alone for the fleet's world model."""
+    entry = BY_KEY["pace/{participant}"]
+    names = [f"{kind}-{robot}" for robot in robots for kind in entry.publishers if kind != "world_model"]
+    return [*names, "world_model"]
+
+
+def instances(entry: Entry, robots: Sequence[str]) -> list[str]:
+    """The concrete keys of `entry` in a mission of `robots`."""
+    if "{robot}" in entry.key:
+        return [entry.instance(robot=r) for r in robots]
+    if "{participant}" in entry.key:
+        return [entry.instance(participant=p) for p in paced_participants(robots)]
+    if "{" in entry.key:
+        return []  # alive/{process}: tokens, not fuzzed
+    return [entry.key]
+
+
+def markdown_table() -> str:
+    """The README's bus table, one row per entry."""
+    lines = ["| key (under `auro/`) | message | delivery | from -> to | content |", "| --- | --- | --- | --- | --- |"]
+    for e in ENTRIES:
+        if e.kind is Kind.QUERYABLE:
+            assert e.message is not None and e.reply is not None
+            message = f"`{e.message.__name__}` -> `{e.reply.__name__}`"
+            delivery = "queryable"
+        elif e.kind is Kind.TOKEN:
+            message, delivery = "-", "liveliness token"
+        else:
+            assert e.message is not None
+            message, delivery = f"`{e.message.__name__}`", e.delivery.value
+        lines.append(
+            f"| `{e.key}` | {message} | {delivery} | {', '.join(e.publishers)} -> {', '.join(e.readers)} | {e.description} |"
+        )
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.stdout.write(markdown_table() + "\n")
