@@ -31,6 +31,7 @@ ESTOP = "estop"
 SIM_TRUTH = "sim/truth"
 SIM_MISSION = "sim/mission"
 SIM_ITEM_LOG_HISTORY = "sim/item_log_history"  # queryable: ItemLogHistoryRequest -> ItemLogHistory
+SIM_ESTOP = "sim/estop"  # EStopState: the e-stop state the simulator applied, latched
 SVC_ITEM_ASSESSMENT = "svc/item_assessment"
 SVC_RANDOM_GOAL = "svc/random_goal"
 
@@ -179,7 +180,7 @@ def relative(absolute_key: str, namespace: str = DEFAULT_NAMESPACE) -> str:
 
 def _validate() -> None:
     examples = [
-        CLOCK, ITEM_HOLDERS, ITEM_LOG, ESTOP, SIM_TRUTH, SIM_MISSION, SIM_ITEM_LOG_HISTORY, SVC_ITEM_ASSESSMENT,
+        CLOCK, ITEM_HOLDERS, ITEM_LOG, ESTOP, SIM_ESTOP, SIM_TRUTH, SIM_MISSION, SIM_ITEM_LOG_HISTORY, SVC_ITEM_ASSESSMENT,
         SVC_RANDOM_GOAL, pace("controller-robot1"), alive("nav_planner-robot1"),
         alive_pace("nav_planner-robot1"), alive_pace_input("pose-robot1"), ALL, ALL_ALIVE, ALL_PACE, ALL_PACE_ALIVE,
         ALL_PACE_INPUT_ALIVE, ALL_POSES,

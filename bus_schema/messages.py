@@ -300,9 +300,24 @@ class FsmState(Message):
 
 
 class EStop(Message):
+    """A request to engage or release the emergency stop (anyone -> simulator, nav planners)."""
+
     stamp: Stamp = Field(0.0, description="sim time the sender saw [s], 0 when unknown")
     engaged: bool
     source: str = Field("", max_length=64)
+    command_id: str = Field("", max_length=64, description="echoed in the EStopState that applies it")
+
+
+class EStopState(Message):
+    """The e-stop state the simulator applies (simulator -> all), latched: published at start-up
+    and on every EStop it receives, through a publisher that keeps the last sample, so a process
+    that joins or restarts later learns whether the stop holds."""
+
+    stamp: Stamp = Field(description="sim time the state was applied at [s]")
+    engaged: bool
+    source: str = Field("", max_length=64, description="who asked for it; 'start' for the initial state")
+    command_id: str = Field("", max_length=64, description="the applied EStop's command_id")
+    since: Stamp = Field(description="sim time the current state began [s]")
 
 
 # --- ground truth (simulator -> recorder, tests, benchmarks; never robot logic) ---------------

@@ -2,23 +2,34 @@
 
 `run_service` opens one Bus, runs `main(bus, stop)` until it returns or SIGINT / SIGTERM sets
 `stop`, then cancels it, closes the session and returns an exit code (0 on a clean stop, 1 when
-the service failed unexpectedly).
+the service failed unexpectedly, 2 when the router refuses the session: wrong credentials).
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import logging
 import os
+import re
 import signal
+import socket
 import sys
 from collections.abc import Callable, Coroutine
 from typing import Any
 
+import zenoh
+
 from bus_schema import keys
 from bus_schema.bus import Bus
-from bus_schema.zconfig import ZenohSettings
+from bus_schema.zconfig import ZenohSettings, build_config
+
+EXIT_REFUSED = 2  # the router listens but refuses the session: a wrong password or certificate
+REFUSAL_GRACE = 1.0  # [s] wall a session may take to open before the probes ask why it does not
+PROBE_PERIOD = 0.5  # [s] wall between two probes
+REFUSALS = 3  # refused probes in a row, with a router listening, that mean the credentials are wrong
+_STREAM_ENDPOINT = re.compile(r"^(?:tcp|tls|ws)/\[?([^\]]+?)\]?:(\d+)(?:[?#].*)?$")
 
 
 class _Formatter(logging.Formatter):
@@ -44,6 +55,70 @@ def setup_logging(service: str, robot: str | None = None, level: str | None = No
     return logging.getLogger(f"auro.{service}")
 
 
+def probe_session(settings: ZenohSettings) -> str | None:
+    """Try once to open the session `settings` describe, without zenoh's retries: None when it
+    opens (it is closed at once), else zenoh's error."""
+    config = build_config(settings)
+    config.insert_json5("connect/timeout_ms", "0")
+    config.insert_json5("connect/exit_on_failure", "true")
+    try:
+        session = zenoh.open(config)
+    except zenoh.ZError as exc:
+        return str(exc).split(" at /", 1)[0].strip()  # without the Rust source location
+    session.close()  # type: ignore[no-untyped-call]
+    return None
+
+
+def listening_endpoints(settings: ZenohSettings) -> list[str]:
+    """The stream endpoints (tcp, tls, ws) of `settings` where something accepts a TCP connection."""
+    endpoints: list[str] = json.loads(build_config(settings).get_json("connect/endpoints") or "[]")
+    found = []
+    for endpoint in endpoints:
+        match = _STREAM_ENDPOINT.match(endpoint)
+        if match is None:
+            continue
+        with socket.socket(socket.AF_INET6 if ":" in match[1] else socket.AF_INET, socket.SOCK_STREAM) as s:
+            s.settimeout(1.0)
+            if s.connect_ex((match[1], int(match[2]))) == 0:
+                found.append(endpoint)
+    return found
+
+
+async def refusal(settings: ZenohSettings, log: logging.Logger) -> str:
+    """Returns, with the reason, once a router that listens has refused the session REFUSALS
+    times in a row; never returns while the session could open or no router listens.
+
+    zenoh.open (client mode, connect timeout -1) retries a refused login without end and says
+    nothing: a wrong password and a router not up yet look the same from here. Probes tell them
+    apart: zenoh's one-shot open fails on both, and a router that accepts TCP on the endpoint but
+    not the session refuses the credentials (password, certificate or protocol).
+    """
+    await asyncio.sleep(REFUSAL_GRACE)
+    refused, told_waiting = 0, False
+    while True:
+        try:
+            error = await asyncio.to_thread(probe_session, settings)
+            listening = [] if error is None else await asyncio.to_thread(listening_endpoints, settings)
+        except Exception:  # a probe must never take the service down
+            log.debug("session probe failed", exc_info=True)
+            error, listening = None, []
+        if error is not None and listening:
+            refused += 1
+            if refused >= REFUSALS:
+                where = settings.config_file or "the zenoh config"
+                return (
+                    f"the router at {', '.join(listening)} refuses the session ({refused} tries): check the user and "
+                    f"password (transport/auth/usrpwd) and the certificates (transport/link/tls) in {where}; "
+                    f"zenoh says: {error}"
+                )
+        else:
+            refused = 0
+            if error is not None and not told_waiting:
+                told_waiting = True
+                log.warning("no router listens at %s yet; waiting for one", ", ".join(settings.connect) or "the endpoints")
+        await asyncio.sleep(PROBE_PERIOD)
+
+
 async def serve_forever(
     settings: ZenohSettings,
     process: str,
@@ -60,10 +135,18 @@ async def serve_forever(
         # never come (the runner and its router died), a stop signal must still end the
         # process: the opening thread cannot be cancelled and asyncio.run would wait for it at
         # exit, so leave at once instead.
+        # A router that refuses the session (a wrong password or certificate) ends it instead.
         opening = asyncio.ensure_future(stack.enter_async_context(Bus.open(settings)))
         waiting = asyncio.ensure_future(stop.wait())
-        await asyncio.wait({opening, waiting}, return_when=asyncio.FIRST_COMPLETED)
+        refused = asyncio.ensure_future(refusal(settings, log)) if settings.mode == "client" else None
+        await asyncio.wait({opening, waiting} | ({refused} if refused else set()), return_when=asyncio.FIRST_COMPLETED)
         waiting.cancel()
+        if refused is not None:
+            refused.cancel()
+        if not opening.done() and refused is not None and refused.done() and not refused.cancelled():
+            log.error("%s cannot open a session: %s", process, refused.result())
+            logging.shutdown()
+            os._exit(EXIT_REFUSED)
         if not opening.done():
             log.warning("%s stopped before it reached a router; exiting", process)
             logging.shutdown()

@@ -21,14 +21,14 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import zenoh
 from rich.console import Console
 from rich.logging import RichHandler
 
 from bus_schema import keys
 from bus_schema.bus import Bus
-from bus_schema.codec import ENCODING, encode
 from bus_schema.keys import DEFAULT_NAMESPACE
-from bus_schema.messages import Clock, EStop
+from bus_schema.messages import Clock, EStop, EStopState
 from bus_schema.world import MAX_ROBOTS, occupancy_grid, robot_ids
 from bus_schema.zconfig import DEFAULT_PORT, ZenohSettings
 from deploy import procfile
@@ -290,34 +290,72 @@ def _register_estop(sub: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     p.add_argument("state", choices=("on", "off"), help="on engages, off releases")
     p.add_argument("--port", type=_port, default=DEFAULT_PORT, help="router port on 127.0.0.1 (default %(default)s)")
     p.add_argument("--source", type=_word, default="cli", help="who engages it (default %(default)s)")
+    p.add_argument("--timeout", type=_positive_seconds, default=ESTOP_TIMEOUT,
+                   help="wall seconds to wait for the simulator's acknowledgement (default %(default)s)")
     p.set_defaults(func=cmd_estop, subparser=p)
 
 
-def _matching(publisher: Any) -> bool:
-    # zenoh-python 1.x returns a MatchingStatus object; its stub says bool.
-    status = publisher.matching_status
-    return bool(getattr(status, "matching", status))
+ESTOP_TIMEOUT = 5.0  # [s] wall for the simulator's acknowledgement (and for reaching the router)
+ESTOP_RESEND = 0.5  # [s] wall between repeats of a command not yet acknowledged (repeats are harmless)
 
 
-async def publish_estop(port: int, namespace: str, engaged: bool, source: str, timeout: float = 3.0) -> bool:
-    """Publish one EStop; True when a subscriber was matched before publishing."""
-    settings = ZenohSettings(connect=(f"tcp/127.0.0.1:{port}",), namespace=namespace)
-    async with Bus.open(settings) as bus:
-        clock = bus.latest(keys.CLOCK, Clock)
-        publisher = bus.session.declare_publisher(bus.key(keys.ESTOP), encoding=ENCODING)
-        deadline = time.monotonic() + timeout
-        # Polled: a matching listener would fire on zenoh's thread for a one-shot tool.
-        while not _matching(publisher) and time.monotonic() < deadline:  # noqa: ASYNC110
-            await asyncio.sleep(0.05)
-        matched = _matching(publisher)
-        try:
-            stamp = (await clock.first(0.5)).stamp
-        except TimeoutError:
-            stamp = 0.0
-        publisher.put(encode(EStop(stamp=stamp, engaged=engaged, source=source)))
-        await asyncio.sleep(0.1)  # let the sample leave before the session closes
-        publisher.undeclare()  # type: ignore[no-untyped-call]
-    return matched
+class EStopFailed(Exception):
+    """No simulator acknowledged the e-stop command; the message says what was missing."""
+
+
+async def publish_estop(
+    port: int, namespace: str, engaged: bool, source: str, timeout: float = ESTOP_TIMEOUT
+) -> EStopState:
+    """Publish one EStop on the bus's must-arrive path (congestion control BLOCK) and wait until
+    the simulator has applied it: its latched `sim/estop` state echoes the command's id. Returns
+    that state; raises EStopFailed when no router or no simulator answers within `timeout` [s].
+
+    The command is repeated every ESTOP_RESEND until acknowledged: a fresh session's first put
+    can go out before the router has told it about the simulator's subscription.
+    """
+    settings = ZenohSettings(
+        connect=(f"tcp/127.0.0.1:{port}",),
+        namespace=namespace,
+        # Fail instead of waiting for the router without end, as services do.
+        extra={"connect/timeout_ms": int(timeout * 1000), "connect/exit_on_failure": True},
+    )
+    loop = asyncio.get_running_loop()
+    try:
+        async with Bus.open(settings) as bus:
+            acks = bus.reliable(keys.SIM_ESTOP, EStopState, maxsize=64, history=1)
+            clock = bus.latest(keys.CLOCK, Clock)
+            try:
+                stamp = (await clock.first(min(0.5, timeout))).stamp
+            except TimeoutError:
+                stamp = 0.0  # no clock yet: no simulator, most likely; the ack tells for sure
+            command = EStop(stamp=stamp, engaged=engaged, source=source, command_id=uuid.uuid4().hex[:16])
+            deadline = loop.time() + timeout
+            seen: EStopState | None = None
+            while True:
+                bus.publish(keys.ESTOP, command)
+                resend = min(deadline, loop.time() + ESTOP_RESEND)
+                while (left := resend - loop.time()) > 0:
+                    try:
+                        env = await acks.recv(left)
+                    except TimeoutError:
+                        break
+                    if env.msg.command_id == command.command_id:
+                        return env.msg
+                    seen = env.msg
+                if loop.time() >= deadline:
+                    break
+    except zenoh.ZError as exc:
+        raise EStopFailed(f"could not reach the router on 127.0.0.1:{port} within {timeout:g} s: {exc}") from None
+    if seen is None:
+        raise EStopFailed(
+            f"no simulator acknowledged within {timeout:g} s (nothing on {namespace}/{keys.SIM_ESTOP}): "
+            "is a mission running on this router and namespace?"
+        )
+    state = "engaged" if seen.engaged else "released"
+    raise EStopFailed(
+        f"the simulator did not acknowledge this command within {timeout:g} s; "
+        f"its last state: {state} by {seen.source!r} at sim {seen.stamp:.3f} s"
+    )
 
 
 def cmd_estop(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
@@ -325,9 +363,14 @@ def cmd_estop(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         print(f"auro estop: no router listens on 127.0.0.1:{args.port}; is `auro up` running?", file=sys.stderr)
         return 1
     engaged = args.state == "on"
-    matched = asyncio.run(publish_estop(args.port, _namespace(), engaged, args.source))
-    note = "" if matched else " (warning: nothing subscribes to estop)"
-    print(f"emergency stop {'engaged' if engaged else 'released'}{note}")
+    try:
+        state = asyncio.run(publish_estop(args.port, _namespace(), engaged, args.source, args.timeout))
+    except EStopFailed as exc:
+        print(f"auro estop {args.state}: not applied: {exc}", file=sys.stderr)
+        return 1
+    word = "engaged" if state.engaged else "released"
+    held = f" (in that state since sim {state.since:.3f} s)" if state.since < state.stamp else ""
+    print(f"emergency stop {word}: the simulator applied it at sim {state.stamp:.3f} s{held}")
     return 0
 
 

@@ -29,6 +29,7 @@ from bus_schema.messages import (
     Clock,
     ClusterTruth,
     EStop,
+    EStopState,
     Item,
     ItemHolder,
     ItemHolders,
@@ -422,12 +423,23 @@ async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Eve
     acks: dict[str, float] = {}
     inbox = OrderedInbox(bus, sim, acks, wake)
     estop = bus.latest(keys.ESTOP, EStop)
+    # The applied state is latched on `sim/estop` (the publisher keeps its last sample): a process
+    # that joins or restarts later learns it, and `auro estop` waits for it to echo its command.
+    applied = EStopState(stamp=sim.time, engaged=sim.estop, source="start", since=sim.time)
+    bus.publish_kept(keys.SIM_ESTOP, applied, history=1)
 
     def on_estop(env: Envelope[EStop]) -> None:
+        nonlocal applied
+        since = applied.since
         if env.msg.engaged != sim.estop:
             state = "ENGAGED" if env.msg.engaged else "released"
             log.warning("e-stop %s by %r at sim %.3f s (sent at %.3f s)", state, env.msg.source, sim.time, env.msg.stamp)
-        sim.estop = env.msg.engaged
+            since = sim.time
+        sim.estop = env.msg.engaged  # the next physics step holds (or frees) every robot
+        # Acknowledged every time, a repeat too: the sender waits for its own command_id.
+        applied = EStopState(stamp=sim.time, engaged=sim.estop, source=env.msg.source, command_id=env.msg.command_id,
+                             since=since)  # fmt: skip
+        bus.publish_kept(keys.SIM_ESTOP, applied, history=1)
 
     estop.on_update.append(on_estop)
     pace_alive = bus.alive(keys.ALL_PACE_ALIVE)

@@ -156,21 +156,22 @@ class TestMap:
 
 
 class TestEstop:
-    def estop(self, env: dict[str, str], port: int, state: str) -> subprocess.CompletedProcess[str]:
-        argv = [sys.executable, "-m", "deploy.cli", "estop", state, "--port", str(port)]
+    def estop(self, env: dict[str, str], port: int, state: str, *extra: str) -> subprocess.CompletedProcess[str]:
+        argv = [sys.executable, "-m", "deploy.cli", "estop", state, "--port", str(port), *extra]
         return subprocess.run(argv, cwd=ROOT, env=env, capture_output=True, text=True, timeout=60, check=False)
 
-    async def test_estop_on_and_off_reach_subscribers(self, bus: Bus, router_port: int, proc_env: dict[str, str]) -> None:
-        """`auro estop on` publishes an engaged EStop, `off` a released one."""
+    async def test_estop_without_a_simulator_is_sent_but_fails_clearly(
+        self, bus: Bus, router_port: int, proc_env: dict[str, str]
+    ) -> None:
+        """With a router but no simulator, `auro estop on` publishes an engaged EStop yet exits 1:
+        nobody acknowledged it (the simulator's acknowledgement is tested in test_estop_ack)."""
         sub = bus.reliable(keys.ESTOP, EStop)
         await settle()
-        on = self.estop(proc_env, router_port, "on")
-        assert on.returncode == 0, on.stderr
-        assert "engaged" in on.stdout and "warning" not in on.stdout
+        on = self.estop(proc_env, router_port, "on", "--timeout", "1.5")
+        assert on.returncode == 1, on.stdout
+        assert "no simulator acknowledged" in on.stderr and on.stdout == ""
         first = await sub.recv(10)
-        assert (first.msg.engaged, first.msg.source) == (True, "cli")
-        assert self.estop(proc_env, router_port, "off").returncode == 0
-        assert (await sub.recv(10)).msg.engaged is False
+        assert (first.msg.engaged, first.msg.source) == (True, "cli") and first.msg.command_id
 
     def test_estop_without_router_fails_clearly(self, proc_env: dict[str, str]) -> None:
         """With no router listening, estop exits 1 saying so."""

@@ -136,7 +136,10 @@ class _Active:
     last_goal_distance: float = math.inf
     last_feedback: float = -math.inf
     checked_version: int = -1
-    estop: bool = False
+    estop: bool = False  # held: by the e-stop or by the service's own hold (no fresh scans)
+    by_estop: bool = False  # ... and the e-stop is one of the causes (its statuses were sent)
+    held_since: float = 0.0  # [s] when the current hold began
+    held_for: float = 0.0  # [s] of sim time held so far; not counted against the time limit
 
 
 class Navigator:
@@ -218,29 +221,53 @@ class Navigator:
 
     # --- the tick ----------------------------------------------------------------------------
 
-    def step(self, now: float, pose: Pose2 | None, pose_stamp: float, estop: bool = False) -> StepResult:
-        """One control tick at sim time `now` [s] with the latest map pose (stamped `pose_stamp`)."""
+    def step(
+        self, now: float, pose: Pose2 | None, pose_stamp: float, estop: bool = False, hold: str | None = None
+    ) -> StepResult:
+        """One control tick at sim time `now` [s] with the latest map pose (stamped `pose_stamp`).
+
+        An engaged e-stop (`estop`) pauses the goal, it does not end it: the robot is stopped,
+        the goal stays ACTIVE and its feedback goes on, and a status ACTIVE / ESTOP says why it
+        does not move; on release a status ACTIVE / NONE says it resumes, with a fresh plan and
+        progress window. The time held does not count against the goal's time limit. `hold`
+        (a reason) pauses the goal the same way for the service's own causes (no fresh scans),
+        without the e-stop's statuses.
+        """
         res = StepResult()
         act = self.active
         if act is None:
             self.last_command = Command(0.0, 0.0)
             return res
         p = self.params
-        if estop:
-            if not act.estop:
+        goal_id = act.goal.goal_id
+        if estop != act.by_estop:  # the e-stop's own statuses, whatever else holds the goal
+            act.by_estop = estop
+            if estop:
                 res.notes.append("e-stop engaged: holding the goal, robot stopped")
+                detail = "held by the emergency stop: robot stopped, goal paused"
+                res.statuses.append(StatusEvent(goal_id, NavState.ACTIVE, NavReason.ESTOP, detail))
+            else:
+                res.notes.append("e-stop released")
+                detail = "e-stop released: resuming" if hold is None else f"e-stop released; still held: {hold}"
+                res.statuses.append(StatusEvent(goal_id, NavState.ACTIVE, NavReason.NONE, detail))
+        if estop or hold is not None:
+            if not act.estop:
+                act.held_since = now
+                if hold is not None and not estop:
+                    res.notes.append(f"{hold}: holding the goal, robot stopped")
             act.estop = True
             self.last_command = Command(0.0, 0.0)
             self._feedback(res, now, pose)
             return res
         if act.estop:
             act.estop = False
+            act.held_for += now - act.held_since
             act.checkpoint, act.checkpoint_time = None, now
             act.blocked_since = None
             act.need_plan = act.force_switch = True
-            res.notes.append("e-stop released: resuming")
+            res.notes.append("hold released: resuming")
         goal = act.goal
-        if goal.time_limit is not None and now - act.started > goal.time_limit:
+        if goal.time_limit is not None and now - act.started - act.held_for > goal.time_limit:
             return self._finish(res, NavState.ABORTED, NavReason.TIMED_OUT, f"not reached within {goal.time_limit:g} s")
         if pose is None or now - pose_stamp > p.pose_timeout:
             if act.stale_since is None:

@@ -6,6 +6,10 @@ Goal and cancel are queryables; ACTIVE / SUCCEEDED / ABORTED / CANCELED go out o
 map-frame pose (published by the pose service at the odometry rate) fixes map -> odom, and the
 newest odometry is composed onto it, so a pose service lagging a few ms costs nothing. The loop is
 a paced Clock participant, so the simulator cannot run ahead of the commands.
+
+The e-stop pauses the active goal (see `Navigator.step`): it holds while either the newest
+`estop` command or the simulator's latched `sim/estop` state says engaged, so a planner that
+starts or restarts during a stop learns it from the simulator and holds too.
 """
 
 from __future__ import annotations
@@ -19,10 +23,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from bus_schema import keys, world
-from bus_schema.bus import Bus, Envelope, Inbox
+from bus_schema.bus import Bus, Envelope, Inbox, Reliable
 from bus_schema.clock import Clock
 from bus_schema.messages import (
     EStop,
+    EStopState,
     LaserScan,
     NavCancel,
     NavCancelResponse,
@@ -116,6 +121,7 @@ class NavPlannerService:
         self._k_feedback = keys.nav_feedback(self.robot)
         self._k_plan = keys.nav_plan(self.robot)
         self._estop = False
+        self.estop_states: Reliable[EStopState] | None = None  # the simulator's, latched
         self.ticks = 0
         self._requests: list[tuple[float, GoalSpec | str]] = []  # (clock at arrival [s], goal or id to cancel)
 
@@ -125,10 +131,17 @@ class NavPlannerService:
         self._scan = env.msg
         self._scan_stamp = max(self._scan_stamp, env.msg.stamp)
 
-    def on_estop(self, env: Envelope[EStop]) -> None:
+    def on_estop(self, env: Envelope[EStop] | Envelope[EStopState]) -> None:
+        """An e-stop command, or the state the simulator applied (latched): the newest wins."""
         if env.msg.engaged != self._estop:
             log.warning("e-stop %s by %r", "engaged" if env.msg.engaged else "released", env.msg.source)
         self._estop = env.msg.engaged
+
+    def _take_estop_states(self) -> None:
+        if self.estop_states is None:
+            return
+        while (env := self.estop_states.get_nowait()) is not None:
+            self.on_estop(env)
 
     # Goals and cancels are answered at once but take effect at the first tick after the stamp
     # they arrived at: the controller that sends them ticks at the same stamps as this loop, so
@@ -233,6 +246,7 @@ class NavPlannerService:
         self.nav.on_scan(lidar, angles, ranges, scan.range_min, scan.range_max)
 
     def tick(self, now: float) -> None:
+        self._take_estop_states()
         self._take_requests(now)
         self._feed_scan()
         pose, stamp = self.tracker.pose(now)
@@ -247,10 +261,8 @@ class NavPlannerService:
             else:
                 log.warning("scans are back: resuming")
         # Without a pose the navigator stops the robot itself (and aborts NO_POSE in time).
-        hold = blind and pose is not None
-        res = self.nav.step(now, pose, stamp, self._estop or hold)
-        if hold and not self._estop:
-            res.notes = [n for n in res.notes if not n.startswith("e-stop")]
+        hold = "no fresh scan" if blind and pose is not None else None
+        res = self.nav.step(now, pose, stamp, self._estop, hold)
         self._publish(res)
         self.ticks += 1
 
@@ -263,6 +275,7 @@ async def run_nav_planner(bus: Bus, settings: NavSettings, stop: asyncio.Event) 
     bus.latest(keys.pose(settings.robot), RobotPose, inbox=inbox).on_update.append(service.tracker.on_pose)
     bus.latest(keys.scan(settings.robot), LaserScan, inbox=inbox).on_update.append(service.on_scan)
     bus.latest(keys.ESTOP, EStop, inbox=inbox).on_update.append(service.on_estop)
+    service.estop_states = bus.reliable(keys.SIM_ESTOP, EStopState, maxsize=64, history=1, inbox=inbox)
     bus.serve(keys.nav_goal(settings.robot), NavGoal, service.on_goal)
     bus.serve(keys.nav_cancel(settings.robot), NavCancel, service.on_cancel)
     log.info("nav planner up for %s (obstacles %s); waiting for the clock", settings.robot, settings.with_obstacles)
