@@ -31,7 +31,7 @@ from bus_schema.keys import DEFAULT_NAMESPACE
 from bus_schema.messages import Clock, EStop, EStopState
 from bus_schema.world import MAX_ROBOTS, occupancy_grid, robot_ids
 from bus_schema.zconfig import DEFAULT_PORT, ZenohSettings
-from deploy import procfile
+from deploy import procfile, referee
 from deploy.argtypes import count
 from deploy.argtypes import non_negative as _non_negative
 from deploy.argtypes import positive_seconds as _positive_seconds
@@ -44,7 +44,7 @@ from deploy.strategies import installed_strategies
 log = logging.getLogger("auro.cli")
 
 # What a previous run left in OUT; removed before a new run so results never mix.
-RUN_OUTPUTS = ("log.csv", "recording.rrd", "summary.json")
+RUN_OUTPUTS = ("log.csv", "recording.rrd", "summary.json", "referee.json", "truth.jsonl")
 RUN_DIRS = ("logs",)
 CAMERAS = ("fast", "render")
 EXIT_ON_SIGNAL = {"interrupted": 128 + signal.SIGINT, "terminated": 128 + signal.SIGTERM}  # shell convention
@@ -221,6 +221,8 @@ def build_summary(
         "port": args.port,
         "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "git": git_state(),
+        # The simulator's referee (its last atomic write of OUT/referee.json); None when it wrote none.
+        "referee": referee.load_block(out),
         "outputs": {name: str(out / name) for name in RUN_OUTPUTS} | {"logs": str(out / "logs")},
     }
 
@@ -276,6 +278,10 @@ def cmd_up(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     restarted = {k: v for k, v in result.restarts.items() if v}
     if restarted:
         print("restarts: " + ", ".join(f"{k} {v}" for k, v in restarted.items()))
+    if summary["referee"] is not None:
+        ref = summary["referee"]
+        worst = ref["worst_clearance_m"]
+        print(f"referee: {ref['violations']} violations, {ref['contacts']} contacts, worst clearance {worst} m")
     for name in ("log.csv", "recording.rrd", "summary.json"):
         path = out / name
         print(f"{name:<14} {path}" + ("" if path.exists() else "  (not written)"))
@@ -414,6 +420,7 @@ COMMANDS: list[Callable[[argparse._SubParsersAction[argparse.ArgumentParser]], N
     _register_map,
     _register_bench,
     _register_chaos,
+    referee.register,
 ]
 
 

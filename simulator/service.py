@@ -17,6 +17,7 @@ import math
 import sys
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import zenoh
@@ -52,6 +53,7 @@ from simulator.detection import detect_items
 from simulator.engine import SimConfig, Simulation
 from simulator.items import COLOUR_ORDER
 from simulator.pacing import ClockSchedule, PaceGate, WallPacer, participant_name
+from simulator.referee import Referee, TruthLog, write_json_atomic
 
 PROCESS = "simulator"
 log = logging.getLogger("auro.simulator")
@@ -66,6 +68,7 @@ WATCH_PERIOD = 0.02  # [wall s] between checks that the router is still there
 REJOIN_TIMEOUT = 5.0  # [wall s] to wait for paced participants to rejoin a restarted router
 CLOCK_HEARTBEAT = 0.1  # [sim s] the longest gap between clock samples when nobody awaits one
 ITEM_LOG_HISTORY_MAX = 100_000  # item logs kept for late / reconnecting loggers (10 Hz: ~2.8 h)
+REFEREE_PERIOD = 5.0  # [sim s] between rewrites of OUT/referee.json
 
 
 @dataclass(frozen=True)
@@ -85,6 +88,7 @@ class Settings:
     await_timeout: float  # [wall s]
     dt: float = 0.01  # [sim s]
     full_frame_render: bool = False  # render mode: render whole frames, not just windows around items
+    out: Path | None = None  # where the referee writes referee.json and truth.jsonl; None: nowhere
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -107,6 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--await-participants", type=int, default=0, help="hold sim time at 0 until this many paced participants are live"
     )
     parser.add_argument("--await-timeout", type=float, default=30.0, help="give up waiting for them after [wall s]")
+    parser.add_argument("--out", type=Path, default=None, help="folder for the referee's referee.json and truth.jsonl")
     add_zenoh_args(parser)
     return parser
 
@@ -155,6 +160,8 @@ def parse_settings(parser: argparse.ArgumentParser, args: argparse.Namespace) ->
         parser.error(f"--await-participants must be >= 0, got {args.await_participants}")
     if args.await_timeout <= 0:
         parser.error(f"--await-timeout must be > 0 wall seconds, got {args.await_timeout}")
+    if args.out is not None and not args.out.is_dir():
+        parser.error(f"--out must be an existing folder, got {str(args.out)!r}")
     return Settings(
         robots=args.robots,
         seed=args.seed,
@@ -170,6 +177,7 @@ def parse_settings(parser: argparse.ArgumentParser, args: argparse.Namespace) ->
         await_participants=args.await_participants,
         await_timeout=args.await_timeout,
         full_frame_render=args.full_frame_render,
+        out=args.out,
     )
 
 
@@ -409,13 +417,36 @@ async def run_simulator(bus: Bus, settings: Settings, stop: asyncio.Event) -> No
             camera=settings.camera,
         )
     )
+    truth = TruthLog(settings.out / "truth.jsonl") if settings.out is not None else None
+    referee = Referee(sim.arena, sim.robot_ids, [i.colour for i in sim.rules.items], truth=truth, seed=settings.seed,
+                      dt=settings.dt)  # fmt: skip
     try:
-        await _loop(bus, sim, settings, stop)
+        await _loop(bus, sim, settings, stop, referee)
     finally:
+        # Whatever ended the run, what the referee saw stays: the block, and the truth log closed.
+        _write_referee(settings, referee, sim.time, final=True)
+        referee.finish(sim.time)
+        log.info(
+            "referee: %d steps, %d contacts, %d violations, worst clearance %.4f m, %.1f us per step",
+            referee.steps, referee.contacts, referee.violations, referee.worst_clearance,
+            1e6 * referee.seconds / max(1, referee.steps),
+        )  # fmt: skip
+        for v in referee.first:
+            log.error("referee: t=%.2f s %s: %s", v.stamp, v.rule, v.text)
         sim.close()
 
 
-async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Event) -> None:
+def _write_referee(settings: Settings, referee: Referee, stamp: float, final: bool = False) -> None:
+    """OUT/referee.json: the referee block so far, replaced atomically (a crash keeps the last one)."""
+    if settings.out is None:
+        return
+    try:
+        write_json_atomic(settings.out / "referee.json", {**referee.block(), "stamp": stamp, "final": final})
+    except OSError as exc:
+        log.error("cannot write %s: %s", settings.out / "referee.json", exc)
+
+
+async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Event, referee: Referee) -> None:
     out = Publisher(bus, sim, settings)
     bus.serve(keys.SIM_ITEM_LOG_HISTORY, ItemLogHistoryRequest, out.item_log_history)
     wake = asyncio.Event()
@@ -470,6 +501,7 @@ async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Eve
 
     odom_due, scan_due = Every(1.0 / ODOM_RATE), Every(1.0 / world.LIDAR_RATE)
     truth_due, camera_due, mission_due = Every(1.0 / TRUTH_RATE), Every(1.0 / settings.camera_rate), Every(MISSION_PERIOD)
+    referee_due = Every(REFEREE_PERIOD)
 
     def publish_due() -> None:
         now = sim.time
@@ -614,6 +646,9 @@ async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Eve
             log.info("sim %.1f s: %s %s %s #%d (cluster %d) at (%.2f, %.2f)%s", ev.stamp, ev.robot, ev.kind,
                      item.colour.value, ev.item_id, item.cluster, drop.x if drop else item.x, drop.y if drop else item.y,
                      more)  # fmt: skip
+        referee.check(sim)
+        if referee_due(sim.time):
+            _write_referee(settings, referee, sim.time)
         # Sensors first, then the clock: a participant woken by stamp t finds data of t sent.
         if sim.rules_checked:
             out.item_state()
