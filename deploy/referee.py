@@ -81,7 +81,7 @@ def box_box(
 ) -> FloatArray:
     """Signed distance [m] between boxes a and b (each centre, yaw, corners, hx, hy; leading dims
     broadcast): the gap when apart (attained at a corner of one of them, both being convex), minus
-    the penetration depth (the least overlap over the four edge normals) when they overlap."""
+    the penetration depth (the shortest separating push over the four edge normals) when they overlap."""
     ca, ya, pa, hxa, hya = a
     cb, yb, pb_, hxb, hyb = b
     gap = np.minimum(box_sdf(pa, cb, yb, hxb, hyb).min(axis=-1), box_sdf(pb_, ca, ya, hxa, hya).min(axis=-1))
@@ -89,7 +89,8 @@ def box_box(
     for yaw in (ya, ya + math.pi / 2, yb, yb + math.pi / 2):
         n = np.stack([np.cos(yaw), np.sin(yaw)], axis=-1)[..., None, :]
         qa, qb = (pa * n).sum(axis=-1), (pb_ * n).sum(axis=-1)
-        overlap = np.minimum(overlap, np.minimum(qa.max(-1), qb.max(-1)) - np.maximum(qa.min(-1), qb.min(-1)))
+        # The shortest push along this axis that separates them (either way; it covers containment).
+        overlap = np.minimum(overlap, np.minimum(qa.max(-1) - qb.min(-1), qb.max(-1) - qa.min(-1)))
     return np.where(overlap > 0, -overlap, gap)
 
 
@@ -318,7 +319,9 @@ def disagreements(verdict: Verdict, block: dict[str, Any] | None) -> list[str]:
     if verdict.steps is not None and int(block.get("steps", -1)) != verdict.steps:
         problems.append(f"steps: simulator {block.get('steps')}, truth.jsonl {verdict.steps}")
     # The offline check sees poses only at the recorded stamps: never closer than every step did.
-    if verdict.worst_clearance < float(block.get("worst_clearance_m", math.inf)) - CLEARANCE_SLACK:
+    # (Not compared once bodies overlap: Bullet's depth of a deep overlap is no exact figure.)
+    online = float(block.get("worst_clearance_m", math.inf))
+    if min(online, verdict.worst_clearance) >= 0.0 and verdict.worst_clearance < online - CLEARANCE_SLACK:
         problems.append(f"worst clearance: simulator {block.get('worst_clearance_m')} m, offline {verdict.worst_clearance:.6f} m")
     return problems
 
