@@ -84,6 +84,8 @@ ENTRIES: tuple[Entry, ...] = (
           ("logger", "recorder", "auro up"), Delivery.KEPT),
     Entry(keys.SIM_TRUTH, Kind.TOPIC, m.SimTruth, "ground truth: robot poses, items, holders (never read by robot logic)",
           _SIM, ("recorder", "controller (oracle)", "auro chaos")),
+    Entry(keys.SIM_ESTOP, Kind.TOPIC, m.EStopState, "the e-stop state the simulator applied, latched for late joiners",
+          _SIM, ("auro estop", "nav_planner"), Delivery.KEPT),
     Entry(keys.SIM_MISSION, Kind.TOPIC, m.MissionInfo, "what is being run: robots, seed, duration, camera", _SIM,
           ("controller (oracle)",), Delivery.MUST_ARRIVE),
     Entry(keys.SIM_ITEM_LOG_HISTORY, Kind.QUERYABLE, m.ItemLogHistoryRequest,

@@ -223,15 +223,20 @@ class TestNavigator:
         assert not sim.nav.cancel("a")[0]
 
     def test_goal_off_the_map_is_rejected(self) -> None:
-        """Only goals off the map are refused at accept time."""
+        """Goals off the map, or with no free cell within their tolerance (inside an obstacle or a
+        wall), are refused at accept time, so they never preempt the active goal."""
         sim = KinematicSim()
         assert not sim.goal(GoalSpec("far", 9.0, 0.0, None))
-        assert sim.goal(GoalSpec("in_obstacle", 1.0, 1.0, None, 0.05))
+        assert not sim.goal(GoalSpec("in_obstacle", 1.0, 1.0, None, 0.05))
+        assert not sim.goal(GoalSpec("in_wall", 3.05, 0.0, None, 0.05))
+        assert sim.goal(GoalSpec("near_obstacle", 1.0, 1.3, None, 0.05))
+        assert sim.goal(GoalSpec("in_obstacle_loose", 1.0, 1.0, None, 0.5))
 
     def test_goal_inside_an_obstacle_aborts_goal_occupied(self) -> None:
-        """A goal on the cylinder with a tiny tolerance aborts GOAL_OCCUPIED at once."""
+        """A goal just off the cylinder (free, but within the robot's radius of it) with a tiny
+        tolerance aborts GOAL_OCCUPIED at once."""
         sim = KinematicSim()
-        sim.goal(GoalSpec("x", 1.0, 1.0, None, 0.05))
+        assert sim.goal(GoalSpec("x", 1.0, 1.3, None, 0.05))
         final = sim.run(1.0)
         assert final is not None and (final.state, final.reason) == (NavState.ABORTED, NavReason.GOAL_OCCUPIED)
 

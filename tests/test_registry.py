@@ -107,7 +107,7 @@ class TestCoverage:
 
 class TestDelivery:
     MUST_ARRIVE = frozenset({
-        "clock", "pace/{participant}", "estop", "item_holders", "item_log", "sim/mission",
+        "clock", "pace/{participant}", "estop", "sim/estop", "item_holders", "item_log", "sim/mission",
         "{robot}/state", "{robot}/nav/status", "{robot}/fleet/state",
     })  # fmt: skip
 

@@ -89,6 +89,21 @@ class Costmap:
 
     # --- queries -------------------------------------------------------------------------------
 
+    def static_free_near(self, x: float, y: float, radius: float) -> bool:
+        """Whether the centre of a cell free in the static map lies within `radius` [m] (at least
+        half a cell) of (x, y): false for a point deep inside a wall or obstacle, or off the arena."""
+        r = max(radius, 0.5 * self.resolution)
+        row, col = self.cell_of(x, y)
+        n = math.ceil(r / self.resolution) + 1
+        r0, r1 = max(row - n, 0), min(row + n + 1, self.height)
+        c0, c1 = max(col - n, 0), min(col + n + 1, self.width)
+        if r0 >= r1 or c0 >= c1:
+            return False
+        rows, cols = np.nonzero(~self.static_lethal[r0:r1, c0:c1])
+        cx = self.origin[0] + (cols + c0 + 0.5) * self.resolution
+        cy = self.origin[1] + (rows + r0 + 0.5) * self.resolution
+        return bool(np.any((cx - x) ** 2 + (cy - y) ** 2 <= r * r))
+
     def cost_at(self, x: float, y: float) -> int:
         """Cost of the cell holding (x, y); lethal outside the grid."""
         row, col = self.cell_of(x, y)

@@ -160,11 +160,16 @@ class Navigator:
     # --- goal lifecycle ----------------------------------------------------------------------
 
     def refusal(self, goal: GoalSpec) -> str | None:
-        """Why `goal` would be refused (non-finite, off the map), or None when it is acceptable."""
+        """Why `goal` would be refused (non-finite, off the map, nothing free within its tolerance), or None."""
         if not all(math.isfinite(v) for v in (goal.x, goal.y, goal.xy_tolerance, goal.yaw_tolerance)):
             return "goal has non-finite values"
         if not self.costmap.in_bounds(goal.x, goal.y):
             return f"goal ({goal.x:.2f}, {goal.y:.2f}) is outside the map"
+        if not self.costmap.static_free_near(goal.x, goal.y, goal.xy_tolerance):
+            return (
+                f"goal ({goal.x:.2f}, {goal.y:.2f}) cannot be reached: inside a wall or obstacle or outside the arena, "
+                f"nothing free within its tolerance {goal.xy_tolerance:.2f} m"
+            )
         return None
 
     def accept(self, goal: GoalSpec, now: float) -> tuple[bool, str, list[StatusEvent]]:
