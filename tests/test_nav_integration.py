@@ -239,8 +239,8 @@ class TestNavigateToPose:
         held = await stack.truth_after(fb.msg.stamp + 1.0)
         later = await stack.truth_after(held.stamp + 3.0)
         assert math.dist(stack.robot_truth(held, robot)[:2], stack.robot_truth(later, robot)[:2]) < 0.005
-        assert stack.status[robot].get_nowait() is not None  # ACTIVE, nothing after it
-        assert stack.status[robot].get_nowait() is None
+        statuses = [(env.msg.state, env.msg.reason) for env in iter(stack.status[robot].get_nowait, None)]
+        assert statuses == [(NavState.ACTIVE, NavReason.NONE), (NavState.ACTIVE, NavReason.ESTOP)]  # paused, not ended
         bus.publish(keys.ESTOP, EStop(stamp=later.stamp, engaged=False, source="test"))
         moving = await stack.truth_after(later.stamp + 2.0)
         assert math.dist(stack.robot_truth(moving, robot)[:2], stack.robot_truth(later, robot)[:2]) > 0.2
