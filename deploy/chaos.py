@@ -42,7 +42,7 @@ from pathlib import Path
 from typing import Any
 
 from bus_schema import keys
-from bus_schema.bus import Alive, Bus, Envelope, QueryError, QueryTimeout
+from bus_schema.bus import Alive, Bus, Envelope, QueryError, QueryTimeout, Reliable
 from bus_schema.messages import FleetState, ItemLog, ItemLogHistory, ItemLogHistoryRequest, SimTruth, WorldItems
 from bus_schema.world import ITEM_RULE_PERIOD, MAX_ROBOTS, robot_ids
 from bus_schema.zconfig import DEFAULT_PORT
@@ -372,6 +372,7 @@ class Chaos:
         self.audit = ClaimAudit()
         self.sim_logs: dict[int, ItemLog] = {}  # item-log tick -> the simulator's ItemLog
         self.bus: Bus | None = None
+        self.item_logs: Reliable[ItemLog] | None = None  # the simulator's, once attached
 
     def travelled_since(self, stamp: float) -> dict[str, float]:
         """Path length [m] of each robot in ground truth from sim time `stamp` to the end."""
@@ -403,7 +404,7 @@ class Chaos:
 
     def record_item_logs(self) -> None:
         """Move the simulator's ItemLogs received so far into `sim_logs`."""
-        while (env := self.item_logs.get_nowait()) is not None:
+        while self.item_logs is not None and (env := self.item_logs.get_nowait()) is not None:
             self.sim_logs[round(env.msg.stamp / ITEM_RULE_PERIOD)] = env.msg
 
     async def fill_gaps(self) -> None:
