@@ -34,20 +34,20 @@ class Observed:
     goals: dict[str, set[str]] = field(default_factory=lambda: defaultdict(set))
 
 
-def start_mission(out: Path, port: int, robots: int, duration: float) -> subprocess.Popen[bytes]:
+def start_mission(out: Path, port: int, robots: int, duration: float, strategy: str = "seed") -> subprocess.Popen[bytes]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("AURO_")}
     env["AURO_NAMESPACE"] = "e2e"
     command = [
         sys.executable, "-m", "deploy.cli", "up", "--robots", str(robots), "--duration", str(duration),
-        "--seed", "0", "--speed", "max", "--out", str(out), "--port", str(port), "--strategy", "seed",
+        "--seed", "0", "--speed", "max", "--out", str(out), "--port", str(port), "--strategy", strategy,
     ]  # fmt: skip
     return subprocess.Popen(command, cwd=ROOT, env=env, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
 
 
-async def run_mission(tmp_path: Path, robots: int, duration: float) -> tuple[int, str, Observed]:
+async def run_mission(tmp_path: Path, robots: int, duration: float, strategy: str = "seed") -> tuple[int, str, Observed]:
     """Run `auro up` while watching its bus; returns its exit code, output and observations."""
     port = free_port()
-    proc = start_mission(tmp_path, port, robots, duration)
+    proc = start_mission(tmp_path, port, robots, duration, strategy)
     seen = Observed()
     settings = ZenohSettings(connect=(f"tcp/127.0.0.1:{port}",), namespace="e2e")
     try:
@@ -109,8 +109,9 @@ class TestMissions:
         assert verify.returncode == 0, verify.stderr
 
     async def test_three_robots_all_work(self, tmp_path: Path) -> None:
-        """In a 60 s three-robot mission every robot changes state and sends navigation goals."""
-        code, output, seen = await run_mission(tmp_path, robots=3, duration=60)
+        """In a 60 s three-robot fleet mission every robot changes state and sends navigation goals,
+        the referee counts no violation, and `auro referee` agrees offline."""
+        code, output, seen = await run_mission(tmp_path, robots=3, duration=60, strategy="fleet")
         assert code == 0, output[-3000:]
         for robot in ("robot1", "robot2", "robot3"):
             assert seen.transitions[robot] >= 2, (robot, dict(seen.transitions))
@@ -118,3 +119,13 @@ class TestMissions:
         summary = json.loads((tmp_path / "summary.json").read_text())
         assert int(final_row(tmp_path / "log.csv")["total_value"]) == summary["score"]
         assert seen.truth is not None and seen.truth.score == summary["score"]
+        referee = summary["referee"]
+        assert referee is not None, output[-3000:]
+        assert referee["steps"] == 6000
+        assert referee["violations"] == 0, referee["first"]
+        offline = await asyncio.to_thread(
+            subprocess.run, [sys.executable, "-m", "deploy.cli", "referee", str(tmp_path)], cwd=ROOT, capture_output=True,
+            text=True, timeout=120, check=False,
+        )  # fmt: skip
+        assert offline.returncode == 0, offline.stdout + offline.stderr
+        assert "agrees with summary.json" in offline.stdout

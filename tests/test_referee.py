@@ -15,6 +15,7 @@ import pytest
 
 from bus_schema.messages import Colour
 from deploy import cli
+from deploy.bench import results
 from deploy.referee import distances
 from simulator.engine import SimConfig, Simulation
 from simulator.referee import CLEARANCE_REACH, Referee, TruthLog, write_json_atomic
@@ -259,3 +260,31 @@ class TestOfflineGeometry:
         finally:
             sim.close()
         assert checked > 30
+
+
+class TestBenchColumn:
+    def summary(self, seed: int, referee: dict[str, Any] | None) -> dict[str, Any]:
+        s: dict[str, Any] = {
+            "strategy": "fleet", "robots": 3, "seed": seed, "duration": 60.0, "sim_seconds": 60.0, "wall_seconds": 30.0,
+            "real_time_factor": 2.0, "score": 50, "items": {c: {"count": 1, "value": 5} for c in ("RED", "GREEN", "BLUE")},
+            "exit_code": 0, "restarts": {},
+        }  # fmt: skip
+        if referee is not None:
+            s["referee"] = referee
+        return s
+
+    def test_the_table_sums_the_referee_counts_and_tolerates_old_runs(self, tmp_path: Path) -> None:
+        """Two refereed runs and one made before the referee: the column sums the two and says so."""
+        blocks = [{"violations": 2, "contacts": 3}, {"violations": 0, "contacts": 1}, None]
+        for seed, block in enumerate(blocks):
+            (tmp_path / str(seed)).mkdir()
+            (tmp_path / str(seed) / "summary.json").write_text(json.dumps(self.summary(seed, block)), encoding="utf-8")
+        runs = [results.load_run(tmp_path / str(seed)) for seed in range(3)]
+        assert [r.violations for r in runs] == [2, 0, None]
+        (row,) = results.aggregate(runs)
+        assert (row.refereed, row.violations, row.contacts) == (2, 2, 4)
+        assert "| 2 / 4 (2 of 3 runs) |" in results.markdown([row])
+        assert results.csv_rows([row])[0]["violations"] == "2"
+        (old,) = results.aggregate(runs[2:])
+        assert results.markdown([old]).splitlines()[2].endswith("| - |")
+        assert results.csv_rows([old])[0]["violations"] == ""

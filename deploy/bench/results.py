@@ -48,6 +48,8 @@ class Run:
     restarts: int  # service restarts during the run
     camera: str = "fast"
     revision: str = "unknown"  # the code that made it: short git hash, "+dirty" if uncommitted changes
+    violations: int | None = None  # the referee's rule violations; None for runs made before the referee
+    contacts: int | None = None  # the referee's contacts (bodies touching)
     times: tuple[float, ...] = ()
     scores: tuple[int, ...] = ()
 
@@ -104,11 +106,19 @@ def load_run(path: Path) -> Run:
             restarts=sum(int(v) for v in summary.get("restarts", {}).values()),
             camera=str(summary.get("camera", "fast")),
             revision=revision_of(summary),
+            violations=_referee_count(summary, "violations"),
+            contacts=_referee_count(summary, "contacts"),
             times=times,
             scores=scores,
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise RunError(f"{summary_path}: missing or bad field ({exc})") from None
+
+
+def _referee_count(summary: dict[str, Any], name: str) -> int | None:
+    """A count from summary.json's `referee` block; None when the run has none (older runs)."""
+    block = summary.get("referee")
+    return int(block[name]) if isinstance(block, dict) and name in block else None
 
 
 def revision_of(summary: dict[str, Any]) -> str:
@@ -179,6 +189,9 @@ class Row:
     oracle_pairs: int = 0  # seeds both ran
     per_seed: dict[int, int] = field(default_factory=dict)
     revisions: tuple[str, ...] = ()  # the code revisions that made the completed runs
+    refereed: int = 0  # completed runs with a referee block
+    violations: int = 0  # summed over the refereed runs
+    contacts: int = 0  # summed over the refereed runs
 
 
 def aggregate(runs: Iterable[Run]) -> list[Row]:
@@ -215,6 +228,9 @@ def aggregate(runs: Iterable[Run]) -> list[Row]:
                 restarts=sum(r.restarts for r in done),
                 per_seed={r.seed: r.score for r in done},
                 revisions=tuple(sorted({r.revision for r in done})),
+                refereed=sum(r.violations is not None for r in done),
+                violations=sum(r.violations or 0 for r in done),
+                contacts=sum(r.contacts or 0 for r in done),
             )
         )
     oracle = {row.robots: row for row in rows if row.strategy == ORACLE}
@@ -243,7 +259,7 @@ CSV_FIELDS = (
     "strategy", "robots", "runs", "failed", "seeds", "score_mean", "score_std",
     *(f"{c.lower()}_{k}" for c in COLOURS for k in ("mean", "std")),
     "rtf_mean", "rtf_std", "wall_mean_s", "slope_per_min", "intercept", "restarts", "oracle_fraction", "oracle_pairs",
-    "revisions",
+    "revisions", "refereed", "violations", "contacts",
 )  # fmt: skip
 
 
@@ -273,6 +289,9 @@ def csv_rows(rows: Iterable[Row]) -> list[dict[str, str]]:
             "oracle_fraction": _num(r.oracle_fraction),
             "oracle_pairs": str(r.oracle_pairs),
             "revisions": " ".join(r.revisions),
+            "refereed": str(r.refereed),
+            "violations": str(r.violations) if r.refereed else "",
+            "contacts": str(r.contacts) if r.refereed else "",
         }
         for c in COLOURS:
             record[f"{c.lower()}_mean"] = _num(r.items_mean[c])
@@ -297,8 +316,9 @@ def _pm(mean: float, std: float, digits: int = 1) -> str:
 def markdown(rows: Sequence[Row], duration: float | None = None) -> str:
     """The table as GitHub Markdown (mean ± sample std over completed runs)."""
     head = (
-        "| strategy | robots | runs | score | red | green | blue | score/min (fit) | RTF | wall/run [s] | of oracle |\n"
-        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n"
+        "| strategy | robots | runs | score | red | green | blue | score/min (fit) | RTF | wall/run [s] | of oracle "
+        "| violations / contacts |\n"
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n"
     )
     lines = []
     for r in rows:
@@ -310,14 +330,23 @@ def markdown(rows: Sequence[Row], duration: float | None = None) -> str:
             f"| {r.strategy} | {r.robots} | {runs} | {_pm(r.score_mean, r.score_std)} | "
             f"{_pm(r.items_mean['RED'], r.items_std['RED'])} | {_pm(r.items_mean['GREEN'], r.items_std['GREEN'])} | "
             f"{_pm(r.items_mean['BLUE'], r.items_std['BLUE'])} | {_num(r.slope_per_min, 2) or '-'} | "
-            f"{_pm(r.rtf_mean, r.rtf_std, 2)} | {_num(r.wall_mean, 1) or '-'} | {frac} |"
+            f"{_pm(r.rtf_mean, r.rtf_std, 2)} | {_num(r.wall_mean, 1) or '-'} | {frac} | {_referee_cell(r)} |"
         )
     note = f"Mission length {duration:g} sim s. " if duration is not None else ""
     note += "Values are mean ± sample standard deviation over the completed runs; items are counts delivered."
+    note += " Violations / contacts: the referee's counts, summed over the runs (`auro referee` re-checks a run)."
     revisions = sorted({v for r in rows for v in r.revisions})
     if revisions:
         note += f" Made by revision {', '.join(revisions)}."
     return head + "\n".join(lines) + "\n\n" + note + "\n"
+
+
+def _referee_cell(row: Row) -> str:
+    """Violations / contacts summed over the refereed runs ("-" when none was: older runs)."""
+    if not row.refereed:
+        return "-"
+    unrefereed = f" ({row.refereed} of {row.runs} runs)" if row.refereed < row.runs else ""
+    return f"{row.violations} / {row.contacts}{unrefereed}"
 
 
 def write_tables(rows: Sequence[Row], out: Path, duration: float | None = None) -> tuple[Path, Path]:
