@@ -414,6 +414,12 @@ def _register_chaos(sub: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     chaos.register(sub)
 
 
+def _register_fuzz(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    from deploy import fuzz  # noqa: PLC0415  (lazy: hypothesis is a dev dependency; `auro up` never needs it)
+
+    fuzz.register(sub)
+
+
 COMMANDS: list[Callable[[argparse._SubParsersAction[argparse.ArgumentParser]], None]] = [
     _register_up,
     _register_estop,

@@ -1,5 +1,6 @@
-"""Bad input on the bus: hypothesis-drawn malformed payloads are dropped and logged, queryables
-refuse malformed requests with BAD_REQUEST, and the pure services never fail on valid requests."""
+"""Bad input on the bus: the fuzz targets are the registry's, hostile draws are valid and reach
+the schema's edges, malformed payloads are dropped and logged, queryables refuse malformed
+requests with BAD_REQUEST, and the pure services never fail on valid requests."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pydantic import BaseModel
 
-from bus_schema import keys, world
+from bus_schema import keys, registry, world
 from bus_schema.bus import Bus
 from bus_schema.codec import decode
 from bus_schema.messages import (
@@ -22,13 +23,30 @@ from bus_schema.messages import (
     Item,
     ItemAssessmentReply,
     ItemAssessmentRequest,
+    ItemHolders,
     NavCancel,
     NavCancelResponse,
+    NavGoal,
     RandomGoalRequest,
+    Twist,
 )
-from deploy.fuzz import EXAMPLES, draw, malformed, oversize_payload, query_raw, rejected, targets
+from deploy.fuzz import (
+    EXAMPLES,
+    _with,
+    draw,
+    example_payload,
+    hostile,
+    malformed,
+    oversize_payload,
+    query_raw,
+    rejected,
+    targets,
+)
 from services.item_assessment.assess import Camera, assess
+from services.nav.costmap import Costmap
 from services.random_goal.goal import RandomGoalGenerator
+
+_TYPES = sorted({t.message_type for t in targets(1)}, key=lambda t: t.__name__)
 
 
 class TestStrategies:
@@ -37,16 +55,54 @@ class TestStrategies:
         """The payloads the mutations start from decode, so each mutation breaks exactly what it changes."""
         decode(message_type, json.dumps(EXAMPLES[message_type]).encode())
 
-    def test_every_mission_key_has_a_message_type_with_an_example(self) -> None:
-        """The fuzz targets cover every robot key and every global key, each with an example."""
+    def test_targets_are_every_topic_and_queryable_of_the_registry(self) -> None:
+        """The fuzz targets are the registry's, fleet keys included, expanded per robot and per paced participant."""
         found = targets(2)
+        entries = {t.entry for t in found}
+        assert entries == {e.key for e in registry.ENTRIES if e.kind is not registry.Kind.TOKEN}
         rels = {t.rel for t in found}
         for robot in world.robot_ids(2):
-            for key in (keys.cmd_vel, keys.odom, keys.scan, keys.items, keys.camera, keys.pose, keys.state,
-                        keys.nav_feedback, keys.nav_status, keys.nav_plan, keys.nav_goal, keys.nav_cancel):  # fmt: skip
-                assert key(robot) in rels
-        assert {keys.CLOCK, keys.ITEM_LOG, keys.ITEM_HOLDERS, keys.ESTOP, keys.SIM_TRUTH, keys.SVC_RANDOM_GOAL} <= rels
-        assert all(t.message_type in EXAMPLES for t in found)
+            assert {keys.fleet_state(robot), keys.nav_goal(robot), keys.cmd_vel(robot)} <= rels
+        assert {keys.WORLD_ITEMS, keys.WORLD_COVERAGE, keys.ITEM_LOG, keys.SIM_ITEM_LOG_HISTORY} <= rels
+        assert {t.rel for t in found if t.query} == {
+            keys.SIM_ITEM_LOG_HISTORY, keys.SVC_ITEM_ASSESSMENT, keys.SVC_RANDOM_GOAL,
+            *(k(r) for r in world.robot_ids(2) for k in (keys.nav_goal, keys.nav_cancel)),
+        }  # fmt: skip
+
+    @pytest.mark.parametrize("message_type", _TYPES, ids=lambda t: t.__name__)
+    def test_hostile_messages_are_valid_and_reach_the_edges(self, message_type: type[BaseModel]) -> None:
+        """Every hostile draw decodes (the schema accepts it), and the draws are varied."""
+        corpus = draw(hostile(message_type), 60, seed=3)
+        assert len(set(corpus)) >= 30
+        for payload in corpus:
+            decode(message_type, payload)
+
+    @pytest.mark.parametrize("message_type", _TYPES, ids=lambda t: t.__name__)
+    def test_every_message_type_can_be_malformed(self, message_type: type[BaseModel]) -> None:
+        """A type without a hand-written example still gets malformed payloads (from a drawn example)."""
+        assert all(rejected(message_type, p) for p in draw(malformed(message_type), 10, seed=4))
+
+    def test_hostile_extremes(self) -> None:
+        """The hostile corpora hold the named hostile cases: top speeds, far-future stamps, unreachable goals."""
+        twists = [decode(Twist, p) for p in draw(hostile(Twist), 200, seed=5)]
+        assert any(abs(t.linear_x) == 5.0 for t in twists) and any(abs(t.angular_z) == 20.0 for t in twists)
+        assert any(t.stamp >= 1e9 for t in twists) and any(t.stamp == 0.0 for t in twists)
+        grid = world.occupancy_grid(True)
+        costmap = Costmap(grid)
+        goals = [decode(NavGoal, p) for p in draw(hostile(NavGoal), 200, seed=6)]
+        assert all(not costmap.in_bounds(g.x, g.y) or not costmap.static_free_near(g.x, g.y, g.xy_tolerance) for g in goals)
+        assert any(world.distance_to_static(g.x, g.y) < 0 and costmap.in_bounds(g.x, g.y) for g in goals)
+        holders = [decode(ItemHolders, p) for p in draw(hostile(ItemHolders), 100, seed=7)]
+        assert any(h.robot_id not in world.robot_ids(3) for msg in holders for h in msg.data)
+
+    def test_every_float_field_refuses_nan_and_infinity(self) -> None:
+        """No float of any bus message accepts NaN or inf (so hostile floats are finite by construction)."""
+        for message_type in _TYPES:
+            example = example_payload(message_type)
+            for name, value in example.items():
+                if isinstance(value, float):
+                    for bad in ("NaN", "Infinity", "-Infinity"):
+                        assert rejected(message_type, _with(example, name, bad)), (message_type.__name__, name, bad)
 
     def test_draws_are_reproducible_and_varied(self) -> None:
         """The same seed draws the same corpus; a corpus holds many distinct payloads."""
