@@ -4,7 +4,9 @@ while it is engaged, and navigation and the mission resume after release.
 The stop latency is measured from the simulator's own odometry twist (50 Hz): from the sim time
 the simulator received the stop at (its log line) to the first odometry sample of each robot with
 zero twist. The time the message spends on the bus is sim time too at `--speed max` (20 ms of
-delivery is 0.2 s of sim time at 10x), so the latency from sending is printed, not bounded.
+delivery is 0.2 s of sim time at 10x), so the latency from sending is printed, not bounded. The
+stop is sent as `auro estop` sends it (`publish_estop`), which returns the simulator's
+acknowledgement; the nav planners report ACTIVE / ESTOP for the goals it pauses.
 """
 
 from __future__ import annotations
@@ -20,9 +22,10 @@ from conftest import free_port
 
 from bus_schema import keys
 from bus_schema.bus import Bus, Envelope
-from bus_schema.messages import EStop, Odometry, SimTruth
+from bus_schema.messages import EStopState, NavReason, NavState, NavStatus, Odometry, SimTruth
 from bus_schema.world import robot_ids
 from deploy.chaos import ChaosOptions, run_chaos
+from deploy.cli import publish_estop
 from deploy.progress import MissionMonitor
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
@@ -37,10 +40,13 @@ class Observed:
     truth: list[SimTruth] = field(default_factory=list)
     engaged_at: float | None = None  # sim time the stop was sent [s]
     released_at: float | None = None
+    acks: list[EStopState] = field(default_factory=list)  # the simulator's, for engage and release
+    statuses: list[NavStatus] = field(default_factory=list)  # every robot's, with a reason
 
 
-async def drive_estop(bus: Bus, monitor: MissionMonitor, seen: Observed) -> None:
+async def drive_estop(bus: Bus, port: int, monitor: MissionMonitor, seen: Observed) -> None:
     """Engage once every robot is moving, hold 3 s of sim time, release."""
+    bus.latest(keys.ALL_NAV_STATUS, NavStatus).on_update.append(lambda env: seen.statuses.append(env.msg))
     for robot in robot_ids(ROBOTS):
         seen.odom[robot] = []
 
@@ -56,11 +62,11 @@ async def drive_estop(bus: Bus, monitor: MissionMonitor, seen: Observed) -> None
     while not all_moving():  # noqa: ASYNC110  (sim time and odometry are polled)
         await asyncio.sleep(0.01)
     seen.engaged_at = monitor.sim_time
-    bus.publish(keys.ESTOP, EStop(stamp=seen.engaged_at, engaged=True, source="test"))
+    seen.acks.append(await publish_estop(port, bus.namespace, True, "test"))
     while monitor.sim_time < seen.engaged_at + 3.0:  # noqa: ASYNC110
         await asyncio.sleep(0.01)
     seen.released_at = monitor.sim_time
-    bus.publish(keys.ESTOP, EStop(stamp=seen.released_at, engaged=False, source="test"))
+    seen.acks.append(await publish_estop(port, bus.namespace, False, "test"))
 
 
 class TestEmergencyStop:
@@ -72,7 +78,7 @@ class TestEmergencyStop:
             out=tmp_path, duration=30.0, kills=0, robots=ROBOTS, seed=4, port=free_port(), namespace="estop",
             verify_recording=False,
         )  # fmt: skip
-        report = await run_chaos(options, extra=lambda bus, chaos: drive_estop(bus, chaos.monitor, seen))
+        report = await run_chaos(options, extra=lambda bus, chaos: drive_estop(bus, options.port, chaos.monitor, seen))
         assert report.result.exit_code == 0
         assert seen.engaged_at is not None and seen.released_at is not None
         engaged, released = seen.engaged_at, seen.released_at
@@ -81,6 +87,18 @@ class TestEmergencyStop:
         assert match, "the simulator did not log receiving the e-stop"
         received = float(match.group(1))
         assert received >= engaged - 0.01
+        on, off = seen.acks
+        assert (on.engaged, on.source) == (True, "test") and on.since == on.stamp
+        assert abs(on.stamp - received) < 1e-3  # the log line prints it to the millisecond
+        assert off.engaged is False and engaged < on.stamp < off.stamp and off.since == off.stamp
+
+        # The planners say why their goals stand still: ESTOP while engaged, NONE once released.
+        held = [s for s in seen.statuses if s.reason is NavReason.ESTOP]
+        assert held, "no nav planner reported ESTOP"
+        # (a planner learns the release at one of its next 20 Hz ticks, hence the slack)
+        assert all(s.state is NavState.ACTIVE and received <= s.stamp <= off.stamp + 0.5 for s in held), held
+        resumed = {s.goal_id for s in seen.statuses if s.state is NavState.ACTIVE and s.detail.startswith("e-stop released")}
+        assert resumed, "no paused goal was resumed"
 
         latencies, from_sending = {}, {}
         for robot, samples in seen.odom.items():
