@@ -43,7 +43,7 @@ Pose = tuple[float, float, float]
 RULES = ("penetration", "outside_arena", "two_holders", "item_count", "score_unexplained", "drop_outside_home")
 CONTACT_DISTANCE = 0.0  # [m] bodies this close or overlapping touch (Bullet's own contact criterion)
 PENETRATION_TOLERANCE = 1e-3  # [m] deeper overlap is a violation; Bullet's box distances are good to ~0.5 mm
-CLEARANCE_REACH = 0.25  # [m] the worst clearance is measured up to this (reported as this when nothing came closer)
+CLEARANCE_REACH = 0.1  # [m] the worst clearance is measured up to this (reported as this when nothing came closer)
 FIRST_MAX = 10  # violation descriptions kept for the summary
 COLOURS = tuple(Colour)
 POSE_DIGITS = 5  # truth.jsonl pose rounding [m, rad]: 0.01 mm, far below the tolerance
@@ -112,6 +112,9 @@ class Referee:
         self._bounds = broadphase.StaticBounds(arena.with_obstacles)
         self._last: list[Pose | None] = [None] * len(self.robot_ids)
         self._centres: list[tuple[float, float]] = [(math.inf, math.inf)] * len(self.robot_ids)
+        r = broadphase.BODY_RADIUS
+        (x0, x1), (y0, y1) = world.INTERIOR_X, world.INTERIOR_Y
+        self._inner = (x0 + r, x1 - r, y0 + r, y1 - r)  # body centres in here have every corner inside
         self._touching: set[tuple[int, int]] = set()  # (robot index, body order) pairs now in contact
         self._flagged: set[tuple[int, int]] = set()  # pairs now in contact or penetration
         self._active: dict[str, set[Any]] = {rule: set() for rule in RULES}  # lasting conditions now true
@@ -130,6 +133,7 @@ class Referee:
                     "k": "start", "t": 0.0, "robots": self.robot_ids, "obstacles": arena.with_obstacles,
                     "items": [c.value for c in item_colours], "seed": seed, "dt": dt,
                     "contact_distance": CONTACT_DISTANCE, "penetration_tolerance": PENETRATION_TOLERANCE,
+                    "clearance_reach": CLEARANCE_REACH,
                 }
             )  # fmt: skip
 
@@ -158,39 +162,44 @@ class Referee:
         which the arena's bodies are placed at."""
         self.steps += 1
         self._changed = False
-        moved = [i for i, p in enumerate(poses) if p != self._last[i]]
+        last = self._last
+        moved = [i for i, p in enumerate(poses) if p != last[i]]
         if moved:
             watch = max(self.worst_clearance, CONTACT_DISTANCE)
             radius = broadphase.BODY_RADIUS
             limit = watch + radius + broadphase.SLACK
+            statics = len(self._shapes)
+            flagged = self._flagged
+            outside = self._active["outside_arena"]
+            x0, x1, y0, y1 = self._inner
             for i in moved:
-                self._last[i] = poses[i]
-                self._centres[i] = broadphase.body_centre(*poses[i])
-            (x0, x1), (y0, y1) = world.INTERIOR_X, world.INTERIOR_Y
-            for i in moved:
-                cx, cy = self._centres[i]
-                inside = x0 + radius <= cx <= x1 - radius and y0 + radius <= cy <= y1 - radius
-                out = not inside and self._outside(poses[i])
-                x, y, yaw = poses[i]
-                text = f"{self.robot_ids[i]} body outside the arena at ({x:.3f}, {y:.3f}, {yaw:.2f})" if out else ""
-                self._condition(stamp, "outside_arena", i, out, text)
-                near = [k for _, k in self._bounds.within(cx, cy, limit)]
-                for k in near:
+                pose = last[i] = poses[i]
+                cx, cy = self._centres[i] = broadphase.body_centre(*pose)
+                # Only a body within its circumradius of the interior's edge can have a corner out.
+                edge = not (x0 <= cx <= x1 and y0 <= cy <= y1)
+                if edge or i in outside:
+                    out = edge and self._outside(pose)
+                    text = f"{self.robot_ids[i]} body outside the arena at ({pose[0]:.3f}, {pose[1]:.3f}, {pose[2]:.2f})"
+                    self._condition(stamp, "outside_arena", i, out, text)
+                near = self._bounds.within(cx, cy, limit)
+                for _, k in near:
                     self._pair(stamp, i, k, self._distance(i, self.arena.static_ids[k], watch))
-                # A pair flagged before and out of reach now ends its contact / penetration.
-                for key in [key for key in self._flagged if key[0] == i and key[1] < len(self._shapes) and key[1] not in near]:
-                    self._pair(stamp, i, key[1], math.inf)
+                if flagged:
+                    # A pair flagged before and out of reach now ends its contact / penetration.
+                    near_set = {k for _, k in near}
+                    for key in [key for key in flagged if key[0] == i and key[1] < statics and key[1] not in near_set]:
+                        self._pair(stamp, i, key[1], math.inf)
             n = len(poses)
+            reach = watch + broadphase.SLACK + 2 * radius
             for i in range(n):
                 for j in range(i + 1, n):
                     if i not in moved and j not in moved:
                         continue
                     (ax, ay), (bx, by) = self._centres[i], self._centres[j]
-                    key = (i, len(self._shapes) + j)
-                    if math.hypot(ax - bx, ay - by) - 2 * radius <= watch + broadphase.SLACK:
-                        self._pair(stamp, i, key[1], self._distance(i, self.arena.robot_ids[j], watch))
-                    elif key in self._flagged:
-                        self._pair(stamp, i, key[1], math.inf)
+                    if math.hypot(ax - bx, ay - by) <= reach:
+                        self._pair(stamp, i, statics + j, self._distance(i, self.arena.robot_ids[j], watch))
+                    elif (i, statics + j) in flagged:
+                        self._pair(stamp, i, statics + j, math.inf)
         if self.truth is not None and (self._changed or self.steps == 1):
             self._write_poses(stamp, poses)
 
