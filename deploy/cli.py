@@ -427,6 +427,7 @@ COMMANDS: list[Callable[[argparse._SubParsersAction[argparse.ArgumentParser]], N
     _register_bench,
     _register_chaos,
     referee.register,
+    _register_fuzz,
 ]
 
 
