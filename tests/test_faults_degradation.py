@@ -81,9 +81,11 @@ class TestDegradation:
         path = tmp_path / "Procfile"
         path.write_text(without("item_assessment", "random_goal") + "\n")
         seen = Observed()
+        # The seed strategy: the report's controller is the one that queries these two services
+        # (the fleet strategy plans from the world model and asks neither).
         options = ChaosOptions(
             out=tmp_path / "out", duration=40.0, kills=0, seed=5, port=free_port(), procfile=path, namespace="degrade",
-            verify_recording=False,
+            verify_recording=False, strategy="seed",
         )  # fmt: skip
         report = await run_chaos(options, extra=lambda bus, chaos: freeze_nav(bus, chaos, seen))
         assert report.result.exit_code == 0

@@ -8,7 +8,12 @@ time (the runner's own records), the mission runs to its end, the robots drive a
 processes were killed, log.csv is monotone with no item-log tick lost, has the row of every
 ItemLog the simulator published (recorded on chaos's own subscription) and ends on the
 ground-truth score, no two robots claim one item once a restart has settled, and the recording
-verifies. The score keeps at least SCORE_RATIO of the clean run's.
+verifies. The score is above 0 and at most SCORE_LOSS below the clean run's.
+
+SCORE_LOSS, one blue item: this mission (2 robots, 60 s, these nine kills) measured at
+`auro chaos` on seeds 3, 4, 5 and 6 scored clean/chaos 20/35, 5/10, 25/30 and 10/20 (README); a
+60 s mission scores a handful of items, so one item either way is run-to-run noise, and a fleet
+crippled by a kill (the issue's "alive but scoring nothing") falls below it.
 """
 
 from __future__ import annotations
@@ -27,7 +32,7 @@ VICTIMS = (
     "router", "item_assessment", "random_goal", "logger", "recorder",
 )  # fmt: skip
 RESTART_BOUND = 2.0  # [s] wall from SIGKILL to the new process
-SCORE_RATIO = 0.5  # chaos score over the clean run's; see the README's chaos figures
+SCORE_LOSS = 15  # [points] the chaos run may score this much below the clean run; see the module docstring
 
 
 class TestEveryProcessKilled:
@@ -62,5 +67,6 @@ class TestEveryProcessKilled:
         for robot in ("robot1", "robot2"):
             assert report.travelled_after_last_kill.get(robot, 0.0) > 0.2, text
         assert report.clean_score is not None and report.clean_score > 0, text
-        assert report.score >= SCORE_RATIO * report.clean_score, text
+        assert report.score > 0, text
+        assert report.score >= report.clean_score - SCORE_LOSS, text
         assert report.ok, text

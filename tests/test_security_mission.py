@@ -86,7 +86,7 @@ class TestSecureMission:
         out.mkdir()
         params = {
             "robots": "1", "seed": "0", "duration": f"{DURATION:g}", "speed": "max", "camera": "fast",
-            "strategy": "seed", "out": str(out), "obstacles_flag": "", "sim_extra": "",
+            "strategy": "fleet", "out": str(out), "obstacles_flag": "", "sim_extra": "",
         }  # fmt: skip
         specs = procfile.expand(procfile.load(procfile.DEFAULT_PROCFILE), params, topology.robots)
         base = {k: v for k, v in os.environ.items() if not k.startswith("AURO_")}
