@@ -405,7 +405,9 @@ class Chaos:
     def record_item_logs(self) -> None:
         """Move the simulator's ItemLogs received so far into `sim_logs`."""
         while self.item_logs is not None and (env := self.item_logs.get_nowait()) is not None:
-            self.sim_logs[round(env.msg.stamp / ITEM_RULE_PERIOD)] = env.msg
+            tick = env.msg.stamp / ITEM_RULE_PERIOD
+            if tick <= self.monitor.duration / ITEM_RULE_PERIOD + 1:  # a forged far-future stamp (auro fuzz) is no tick
+                self.sim_logs[round(tick)] = env.msg
 
     async def fill_gaps(self) -> None:
         """Ask the simulator's `sim/item_log_history` for the ItemLogs chaos's own subscription
