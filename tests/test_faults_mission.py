@@ -10,10 +10,12 @@ ItemLog the simulator published (recorded on chaos's own subscription) and ends 
 ground-truth score, no two robots claim one item once a restart has settled, and the recording
 verifies. The score is above 0 and at most SCORE_LOSS below the clean run's.
 
-SCORE_LOSS, one blue item: this mission (2 robots, 60 s, these nine kills) measured at
-`auro chaos` on seeds 3, 4, 5 and 6 scored clean/chaos 20/35, 5/10, 25/30 and 10/20 (README); a
-60 s mission scores a handful of items, so one item either way is run-to-run noise, and a fleet
-crippled by a kill (the issue's "alive but scoring nothing") falls below it.
+SCORE_LOSS, two blue items: this mission (2 robots, 60 s, these nine kills) scored clean/chaos
+20/35, 35/10 and 35/25 in three runs of this test (seed 3), and 5/10, 25/30, 10/20 with `auro chaos` on
+seeds 4, 5, 6 (README). A 60 s mission scores a handful of items and the same seed's clean runs
+alone differ by 15, so one item of slack failed a run; two items hold every measured run. The
+bound with `score > 0` fails a fleet crippled by a kill (alive but scoring nothing); a sharper one
+needs missions longer than CI affords.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ VICTIMS = (
     "router", "item_assessment", "random_goal", "logger", "recorder",
 )  # fmt: skip
 RESTART_BOUND = 2.0  # [s] wall from SIGKILL to the new process
-SCORE_LOSS = 15  # [points] the chaos run may score this much below the clean run; see the module docstring
+SCORE_LOSS = 30  # [points] the chaos run may score this much below the clean run; see the module docstring
 
 
 class TestEveryProcessKilled:
