@@ -7,6 +7,10 @@ participant's `awaiting`, so the world cannot outrun the services at `--speed ma
 input-driven participant (the pose service) acks each input it has handled instead
 (`handled`), and the simulator publishes no clock stamp past its newest: a loop woken at t
 finds the poses of every odometry stamped up to t.
+
+A sample that jumps further ahead than the simulator could have advanced since the last one
+(`implausible_jump`) is refused and logged: one forged far-future stamp would otherwise freeze
+every service, which ignores all later (older) real samples.
 """
 
 from __future__ import annotations
@@ -14,15 +18,39 @@ from __future__ import annotations
 import asyncio
 import heapq
 import itertools
+import logging
 import math
 from collections.abc import AsyncIterator
 
 from bus_schema import keys
-from bus_schema.bus import Bus, Envelope
+from bus_schema.bus import Bus, Envelope, RateLimitedLog
 from bus_schema.messages import Clock as ClockMsg
 from bus_schema.messages import PaceAck
 
 INPUT_EPSILON = 1e-6  # [s] an INPUT ack's `awaiting` lies this far past the newest handled stamp
+# How far sim time may plausibly run between two clock samples. The simulator publishes at least
+# every 0.1 sim s while it steps, and `--speed max` has run at a few to tens of sim s per wall s
+# here; a paced participant's lag (at most 10 sim s) does not widen this, since it only holds
+# the clock back. Both bounds are far above those figures, so only a broken or forged sender
+# trips them; a receiver that was blocked for a while gets a bound grown by the wall time.
+MAX_CLOCK_STEP = 1.0  # [sim s] a sample may lie this far past the last one, however soon it comes
+MAX_CLOCK_RATE = 1000.0  # [sim s per wall s] and further by this much per wall second since then
+MAX_MISSION = 86400.0  # [sim s] no mission is longer (the simulator refuses a longer --duration)
+
+log = logging.getLogger("auro.clock")
+
+
+def implausible_jump(now: float, stamp: float, wall_gap: float | None) -> str | None:
+    """Why a clock sample stamped `stamp` [s] cannot follow the last accepted one at `now` [s],
+    `wall_gap` wall seconds after it (None: it is the first sample); None when it can."""
+    if not math.isfinite(stamp) or stamp > MAX_MISSION:
+        return f"stamp {stamp:.6g} s is past the longest mission ({MAX_MISSION:g} s)"
+    if wall_gap is None or stamp <= now:
+        return None
+    bound = MAX_CLOCK_STEP + MAX_CLOCK_RATE * max(0.0, wall_gap)
+    if stamp - now > bound:
+        return f"jumps {stamp - now:.6g} s ahead of {now:.3f} s, {wall_gap:.3f} s wall after it (at most {bound:.3g} s)"
+    return None
 
 
 class Clock:
@@ -43,10 +71,20 @@ class Clock:
                 bus.declare_token(keys.alive_pace_input(participant))
             bus.declare_token(keys.alive_pace(participant))
         self._last_ack = -1.0
+        self._accepted_at: float | None = None  # wall time [s] the last accepted sample arrived
+        self._refused = RateLimitedLog(log)
 
     def _on_clock(self, env: Envelope[ClockMsg]) -> None:
-        if env.msg.stamp > self.now or not self.started.is_set():
-            self._advance(env.msg.stamp)
+        stamp = env.msg.stamp
+        if stamp <= self.now and self.started.is_set():
+            return
+        gap = None if self._accepted_at is None else env.received - self._accepted_at
+        why = implausible_jump(self.now, stamp, gap)
+        if why is not None:
+            self._refused.warning("clock", "refused clock sample on %s: %s", env.key, why)
+            return
+        self._accepted_at = env.received
+        self._advance(stamp)
 
     def _advance(self, stamp: float) -> None:
         self.now = stamp

@@ -11,7 +11,7 @@ from conftest import settle
 
 from bus_schema import keys
 from bus_schema.bus import Bus
-from bus_schema.clock import Clock
+from bus_schema.clock import MAX_CLOCK_RATE, MAX_CLOCK_STEP, Clock, implausible_jump
 from bus_schema.messages import Clock as ClockMsg
 from bus_schema.messages import PaceAck
 
@@ -115,3 +115,40 @@ class TestPacing:
             await tick(bus2, clock, stamp)
         await asyncio.wait_for(task, 5)
         assert seen == [0.0, 0.3, 0.5, 0.8, 1.0]
+
+
+class TestForgedSamples:
+    def test_a_far_future_sample_is_implausible(self) -> None:
+        """A stamp past the longest mission, or further ahead than the simulator could run in the
+        wall time since the last sample, is refused with a reason; an ordinary step is not."""
+        assert implausible_jump(10.0, 10.1, 0.001) is None
+        assert implausible_jump(10.0, 5.0, 0.001) is None  # stale: ignored elsewhere, not refused
+        assert "ahead" in (implausible_jump(10.0, 3000.0, 0.001) or "")
+        assert "longest mission" in (implausible_jump(10.0, 1.7976931348623157e308, 100.0) or "")
+        assert "longest mission" in (implausible_jump(0.0, 1e9, None) or "")
+
+    def test_the_bound_grows_with_the_wall_time_since_the_last_sample(self) -> None:
+        """A receiver that saw no sample for a while accepts the ground the simulator covered."""
+        jump = MAX_CLOCK_STEP + MAX_CLOCK_RATE * 2.0
+        assert implausible_jump(10.0, 10.0 + jump * 0.99, 2.0) is None
+        assert implausible_jump(10.0, 10.0 + jump * 1.01, 2.0) is not None
+
+    def test_the_first_sample_may_be_any_plausible_mission_time(self) -> None:
+        """A restarted service joins at whatever time the mission has reached."""
+        assert implausible_jump(0.0, 5000.0, None) is None
+
+    async def test_a_forged_future_stamp_does_not_freeze_the_clock(
+        self, bus: Bus, bus2: Bus, caplog: pytest.LogCaptureFixture
+    ) -> None:
+        """After a forged sample stamped far ahead, later real samples still move time and wake
+        sleepers; the refusal is logged."""
+        clock = Clock(bus)
+        await settle()
+        await tick(bus2, clock, 1.0)
+        sleeper = asyncio.create_task(clock.sleep_until(1.5))
+        bus2.publish(keys.CLOCK, ClockMsg(stamp=1.0e6))
+        for stamp in (1.1, 1.2, 1.5):
+            await tick(bus2, clock, stamp)
+        await asyncio.wait_for(sleeper, 5)
+        assert clock.now == 1.5
+        assert any("refused clock sample" in r.getMessage() for r in caplog.records)
