@@ -6,6 +6,7 @@ every message that describes the world carries `stamp`, the sim time [s] it refe
 
 from __future__ import annotations
 
+import math
 from enum import StrEnum
 from typing import Annotated
 
@@ -77,8 +78,9 @@ class LaserScan(Message):
     """A 2-D scan in the lidar frame; ranges[i] is at angle_min + i * angle_increment."""
 
     stamp: Stamp
-    angle_min: Finite = Field(description="angle of the first ray [rad]")
-    angle_increment: Finite = Field(gt=0.0, description="angle between rays [rad]")
+    # One turn either way: a receiver computes angle_min + i * angle_increment for up to 4096 rays.
+    angle_min: Finite = Field(ge=-2 * math.pi, le=2 * math.pi, description="angle of the first ray [rad]")
+    angle_increment: Finite = Field(gt=0.0, le=2 * math.pi, description="angle between rays [rad]")
     range_min: Finite = Field(ge=0.0, description="closest valid return [m]")
     range_max: Finite = Field(gt=0.0, description="farthest valid return [m]")
     ranges: list[Annotated[float, Field(ge=0.0, le=100.0, allow_inf_nan=False)] | None] = Field(

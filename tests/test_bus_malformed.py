@@ -5,15 +5,17 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import logging
+import math
 
 import pytest
 from conftest import settle
 
 from bus_schema import keys
 from bus_schema.bus import Bus, QueryError
-from bus_schema.codec import MAX_PAYLOAD
-from bus_schema.messages import Odometry, RandomGoalReply, RandomGoalRequest
+from bus_schema.codec import MAX_PAYLOAD, DecodeError, decode, encode
+from bus_schema.messages import LaserScan, Odometry, RandomGoalReply, RandomGoalRequest
 
 GOOD = Odometry(stamp=1.0, x=0.5, y=-0.5, yaw=0.1, linear_x=0.2, angular_z=0.0)
 
@@ -97,3 +99,23 @@ class TestMalformedPayloads:
         assert ok.y == 2.0
         with pytest.raises(QueryError, match="BAD_REQUEST"):
             await bus2.query("svc/echo", GOOD, RandomGoalReply, timeout=5)
+
+
+class TestLaserScanBounds:
+    @pytest.mark.parametrize(
+        ("angle_min", "angle_increment"),
+        [(1e300, 0.0175), (-7.0, 0.0175), (0.0, 1e300), (0.0, 7.0), (0.0, 0.0)],
+    )
+    def test_angles_beyond_one_turn_are_refused(self, angle_min: float, angle_increment: float) -> None:
+        """angle_min beyond +-2 pi and an increment outside (0, 2 pi] fail validation."""
+        payload = encode(LaserScan(stamp=0.0, angle_min=0.0, angle_increment=0.0175, range_min=0.12, range_max=3.5,
+                                   ranges=[1.0]))  # fmt: skip
+        body = json.loads(payload) | {"angle_min": angle_min, "angle_increment": angle_increment}
+        with pytest.raises(DecodeError, match="angle"):
+            decode(LaserScan, json.dumps(body).encode())
+
+    def test_the_simulators_scan_is_valid(self) -> None:
+        """A full turn of 360 rays starting at -pi or 0 validates."""
+        for start in (0.0, -math.pi, 2 * math.pi):
+            LaserScan(stamp=0.0, angle_min=start, angle_increment=2 * math.pi / 360, range_min=0.12, range_max=3.5,
+                      ranges=[1.0] * 360)  # fmt: skip
