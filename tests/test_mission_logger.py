@@ -15,6 +15,7 @@ from bus_schema import keys
 from bus_schema.bus import Bus
 from bus_schema.messages import ItemLog
 from services.logger.csvlog import HEADER, CsvLog, LogFormatError
+from services.logger.screen import Verdict, screen, totals
 
 
 def item_log(stamp: float, red: int = 0, green: int = 0, blue: int = 0) -> ItemLog:
@@ -91,6 +92,56 @@ class TestCsvLog:
             CsvLog(path).open()
         assert path.read_text() == "a,b,c\n1,2,3\n"
 
+    def test_totals_that_go_down_are_refused(self, tmp_path: Path) -> None:
+        """A message whose totals are below the last row's is refused, naming the column."""
+        with CsvLog(tmp_path / "log.csv") as log:
+            log.append(item_log(1.0, red=2, blue=1))
+            assert log.skip_reason(item_log(1.1, red=1, blue=1)) == (
+                "totals go down from the row at sim 1.000 s (red_count 1 < 2, total_count 2 < 3, red_value 5 < 10, "
+                "total_value 20 < 25)"
+            )
+            assert log.skip_reason(item_log(1.1, red=2, blue=2)) is None
+
+
+LAST = (1.0, totals(item_log(1.0, red=1)))
+
+
+class TestScreen:
+    def test_a_repeat_of_the_last_totals_one_tick_later_is_written(self) -> None:
+        """The common row (nothing changed since the last tick) needs no confirmation."""
+        assert screen(item_log(1.1, red=1), LAST, []) == (Verdict.WRITE, "")
+
+    def test_the_first_row_of_a_file_is_written(self) -> None:
+        """With no row to compare with, a message is written."""
+        assert screen(item_log(0.0), None, []) == (Verdict.WRITE, "")
+
+    def test_a_change_waits_for_a_later_message_that_keeps_it(self) -> None:
+        """New totals wait until a message within one tick repeats or raises them."""
+        change = item_log(1.1, red=2)
+        assert screen(change, LAST, [])[0] is Verdict.WAIT
+        assert screen(change, LAST, [(item_log(1.2, red=2), False)])[0] is Verdict.WRITE
+        assert screen(change, LAST, [(item_log(1.2, red=2, blue=1), False)])[0] is Verdict.WRITE
+
+    def test_a_change_no_later_message_keeps_is_refused(self) -> None:
+        """Totals above every later message are refused once later messages have settled."""
+        forged = item_log(1.1, red=1000)
+        later = [(item_log(1.2, red=1), True), (item_log(1.3, red=1), True)]
+        assert screen(forged, LAST, later[:1])[0] is Verdict.WAIT  # the next tick may yet confirm it
+        verdict, why = screen(forged, LAST, later)
+        assert verdict is Verdict.REFUSE and "repeats its totals" in why
+        assert screen(forged, LAST, [(m, False) for m, _ in later])[0] is Verdict.WAIT
+
+    def test_a_far_future_stamp_is_refused_when_the_logger_stops(self) -> None:
+        """Nothing follows a forged far-future message: it waits, and is refused at the end."""
+        forged = item_log(3000.0, red=1)
+        assert screen(forged, LAST, [])[0] is Verdict.WAIT
+        verdict, why = screen(forged, LAST, [], final=True)
+        assert verdict is Verdict.REFUSE and "after the last row" in why
+
+    def test_the_last_change_of_a_mission_is_written_at_the_end(self) -> None:
+        """A change one tick after the last row, with nothing after it, is written when the logger stops."""
+        assert screen(item_log(1.1, red=2), LAST, [], final=True) == (Verdict.WRITE, "")
+
 
 def rows_if_any(path: Path) -> list[dict[str, str]]:
     return rows(path) if path.exists() else []
@@ -123,17 +174,48 @@ class TestLoggerProcess:
             try:
                 await alive.wait_for(lambda t: keys.alive("logger") in t, timeout=15)
                 await settle()
-                bus.publish(keys.ITEM_LOG, item_log(1.0 + round_, red=round_ + 1))
+                base = 1.0 + 0.3 * round_  # one item-log tick (0.1 s) after the last round's last row
+                bus.publish(keys.ITEM_LOG, item_log(round(base, 1), red=round_ + 1, green=round_))
                 bus.put_raw(keys.ITEM_LOG, b'{"stamp": "garbage"}')
-                bus.publish(keys.ITEM_LOG, item_log(2.0 + round_, red=round_ + 1, green=1))
-                found = await wait_rows(tmp_path / "log.csv", 2 * (round_ + 1))
+                bus.publish(keys.ITEM_LOG, item_log(round(base + 0.1, 1), red=round_ + 1, green=round_ + 1))
+                bus.publish(keys.ITEM_LOG, item_log(round(base + 0.2, 1), red=round_ + 1, green=round_ + 1))
+                found = await wait_rows(tmp_path / "log.csv", 3 * (round_ + 1))
             finally:
                 code = stop_group(proc)
                 await alive.wait_for(lambda t: keys.alive("logger") not in t, timeout=15)
             assert code == 0, proc.stderr.read().decode() if proc.stderr else ""
-        assert [r["counter"] for r in found] == ["1", "2", "3", "4"]
-        assert [r["total_value"] for r in found] == ["5", "15", "10", "20"]
+        assert [r["counter"] for r in found] == ["1", "2", "3", "4", "5", "6"]
+        assert [r["total_value"] for r in found] == ["5", "15", "15", "20", "30", "30"]
         assert (tmp_path / "log.csv").read_text().count("counter,") == 1
+
+    async def test_forged_item_logs_cost_no_real_row(self, bus: Bus, proc_env: dict[str, str], tmp_path: Path) -> None:
+        """Forged item logs (stamped far ahead, totals far above the real ones, totals going down)
+        are refused with a logged reason, and every real row after them is still written."""
+        real = [item_log(round(t * 0.1, 1), red=t // 10) for t in range(30)]  # a red delivery every 1 s
+        forged = [
+            item_log(3000.0),  # far ahead: every later real row would be older than it
+            item_log(1.45, red=1000),  # totals no later real row reaches
+            item_log(1.0e9, red=7, blue=2),
+        ]
+        proc = start_logger(tmp_path, proc_env)
+        try:
+            alive = bus.alive(keys.alive("logger"))
+            await alive.wait_for(lambda t: keys.alive("logger") in t, timeout=15)
+            await settle()
+            for msg in real[:12] + forged:
+                bus.publish(keys.ITEM_LOG, msg)
+            await wait_rows(tmp_path / "log.csv", 11)
+            bus.publish(keys.ITEM_LOG, item_log(1.15))  # totals below the last row's
+            for msg in real[12:]:
+                bus.publish(keys.ITEM_LOG, msg)
+            await wait_rows(tmp_path / "log.csv", len(real))
+        finally:
+            code = stop_group(proc)
+        err = proc.stderr.read().decode() if proc.stderr else ""
+        assert code == 0, err
+        found = rows(tmp_path / "log.csv")
+        assert [(float(r["sim_time"]), int(r["red_count"])) for r in found] == [(m.stamp, m.red_count) for m in real]
+        assert "dropped item log" in err
 
     def test_refuses_a_file_as_out(self, tmp_path: Path) -> None:
         """--out naming a regular file is refused with a message."""

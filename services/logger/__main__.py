@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import heapq
+import bisect
 import itertools
 import logging
 import sys
@@ -18,6 +18,7 @@ from bus_schema.runtime import run, setup_logging
 from bus_schema.world import ITEM_RULE_PERIOD
 from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_from_args
 from services.logger.csvlog import CsvLog
+from services.logger.screen import HORIZON, Verdict, screen
 
 PROCESS = "logger"
 log = logging.getLogger("auro.logger")
@@ -25,6 +26,7 @@ HISTORY = 100_000  # cached item logs to ask the simulator for after a (re)start
 REORDER = 0.5  # [s] wall a row waits for earlier rows that arrive late (history replay vs live)
 REPLAY_WAIT = 15.0  # [s] wall a restarted logger holds rows that leave a gap, for the history replay
 GAP = ITEM_RULE_PERIOD + 1e-3  # [sim s] rows further apart than one item-log tick leave a gap
+Pending = tuple[float, int, float, ItemLog]  # (stamp [sim s], arrival, wall [s] it arrived, message)
 ASK_PERIOD = 1.0  # [s] wall between asks for the simulator's item log history while a gap stays
 
 
@@ -38,24 +40,23 @@ async def record(bus: Bus, out: Path, stop: asyncio.Event) -> None:
     restarted logger holds them until the replay shows up (bounded by REPLAY_WAIT). The cache's
     replay can lose the race with live samples and never come, so while a gap stays the logger
     also asks the simulator's `sim/item_log_history` queryable for what follows its last row.
+    A message that changes the totals or skips ticks waits until later ones confirm it
+    (`services.logger.screen`), so a forged one is refused without costing a real row.
     """
     sub = bus.reliable(keys.ITEM_LOG, ItemLog, maxsize=HISTORY, history=HISTORY)
     refused = RateLimitedLog(log)
     with CsvLog(out / "log.csv") as csv:
         log.info("logging %s to %s", keys.ITEM_LOG, csv.path)
-        pending: list[tuple[float, int, float, ItemLog]] = []  # heap of (stamp, arrival, wall, msg)
+        pending: list[Pending] = []  # sorted by (stamp, arrival)
         arrivals = itertools.count()
         recovered = csv.last_stamp  # sim time of the last row already in the file, if any
         hold_until = time.monotonic() + REPLAY_WAIT if recovered is not None else 0.0
         last_sync = time.monotonic()
         replayed = 0
 
-        def write(msg: ItemLog) -> None:
+        def refuse(msg: ItemLog, why: str) -> None:
             nonlocal replayed
-            why = csv.skip_reason(msg)
-            if why is None:
-                csv.append(msg)
-            elif why != "logged":
+            if why != "logged":
                 refused.warning("implausible", "dropped item log at sim %.3f s: %s", msg.stamp, why)
             elif recovered is not None and msg.stamp <= recovered + 1e-3:
                 replayed += 1
@@ -84,7 +85,7 @@ async def record(bus: Bus, out: Path, stop: asyncio.Event) -> None:
                     )
                     for msg in reply.items:
                         if msg.stamp < until - 1e-6:
-                            heapq.heappush(pending, (msg.stamp, next(arrivals), time.monotonic(), msg))
+                            bisect.insort(pending, (msg.stamp, next(arrivals), time.monotonic(), msg))
                     if not reply.more or not reply.items or reply.items[-1].stamp >= until:
                         break
                     after = reply.items[-1].stamp
@@ -92,16 +93,39 @@ async def record(bus: Bus, out: Path, stop: asyncio.Event) -> None:
             except QueryError as exc:
                 refused.warning("history", "item log history unavailable: %s", exc)
 
+        def later_than(stamp: float, now: float) -> list[tuple[ItemLog, bool]]:
+            """The buffered messages stamped after `stamp` (up to HORIZON), each with whether it
+            has waited out the reorder window."""
+            out: list[tuple[ItemLog, bool]] = []
+            for i in range(bisect.bisect_right(pending, (stamp, float("inf"))), len(pending)):
+                m_stamp, _, wall, msg = pending[i]
+                if m_stamp > stamp + HORIZON:
+                    break
+                out.append((msg, now - wall >= REORDER))
+            return out
+
         def flush(everything: bool = False) -> None:
             now = time.monotonic()
             while pending and (everything or (not holding(now) and now - pending[0][2] >= REORDER)):
-                write(heapq.heappop(pending)[3])
+                stamp, msg = pending[0][0], pending[0][3]
+                why = csv.skip_reason(msg)
+                if why is None:
+                    last = None if csv.last_stamp is None or csv.last_values is None else (csv.last_stamp, csv.last_values)
+                    verdict, why = screen(msg, last, later_than(stamp, now), final=everything)
+                    if verdict is Verdict.WAIT:
+                        return
+                    if verdict is Verdict.WRITE:
+                        csv.append(msg)
+                        del pending[0]
+                        continue
+                del pending[0]
+                refuse(msg, why)
 
         try:
             while not stop.is_set():
                 try:
                     env = await sub.recv(timeout=REORDER / 2)
-                    heapq.heappush(pending, (env.msg.stamp, next(arrivals), time.monotonic(), env.msg))
+                    bisect.insort(pending, (env.msg.stamp, next(arrivals), time.monotonic(), env.msg))
                 except TimeoutError:
                     pass
                 now = time.monotonic()
@@ -117,7 +141,7 @@ async def record(bus: Bus, out: Path, stop: asyncio.Event) -> None:
                 asking.cancel()
             # On stop (the runtime cancels this task) write what already arrived, then close.
             while (queued := sub.get_nowait()) is not None:
-                heapq.heappush(pending, (queued.msg.stamp, next(arrivals), 0.0, queued.msg))
+                bisect.insort(pending, (queued.msg.stamp, next(arrivals), 0.0, queued.msg))
             flush(everything=True)
             if replayed:
                 log.info("skipped %d replayed item log(s) already in the file", replayed)

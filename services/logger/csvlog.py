@@ -10,7 +10,8 @@ a wall-clock matter, unlike everything that happens in the mission) and on close
 
 A restarted logger also receives the simulator's cached item logs again (zenoh-ext history, so
 the rows it missed while down are written): `skip_reason` tells those already in the file (older
-than the last row, or equal to the trailing rows) and implausible messages from new ones.
+than the last row, or equal to the trailing rows) and implausible messages (totals that are not
+the sum of their colours, or that go down) from new ones.
 """
 
 from __future__ import annotations
@@ -144,7 +145,16 @@ class CsvLog:
         if self._replayed and abs(msg.stamp - self.last_stamp) <= _STAMP_EPS and _row_key(msg) == self._last_values:
             self._replayed -= 1
             return "logged"
+        if self._last_values is not None:
+            down = [f"{c} {a} < {b}" for c, a, b in zip(COLUMNS[1:9], _row_key(msg), self._last_values, strict=True) if a < b]
+            if down:
+                return f"totals go down from the row at sim {self.last_stamp:.3f} s ({', '.join(down)})"
         return None
+
+    @property
+    def last_values(self) -> tuple[int, ...] | None:
+        """The totals of the last row (counts, then values), None before the first."""
+        return self._last_values
 
     def append(self, msg: ItemLog) -> str:
         """Write one row for `msg` and flush it; returns the row."""
