@@ -23,8 +23,11 @@ from deploy.fuzz import Fuzzer, fuzz_mission, summarise
 
 pytestmark = [pytest.mark.slow, pytest.mark.faults, pytest.mark.timeout(900)]
 
-DURATION = 40.0
-SEED = 6
+# One fleet robot makes its first delivery near 50 sim s (seeds 3, 5 and 6 at 60 s: 51.1, 51.3,
+# 52.0 s), so a 40 s mission scores 0 and no bound can tell a crippled robot; 120 s of seed 3
+# scored 45 clean (seed 6: 10, its robot delivered once at 27 s).
+DURATION = 120.0
+SEED = 3
 TOLERANCE = 15  # points: one blue item
 # Registry keys whose hostile valid messages must be bounded or refused without disturbing the robot.
 BOUNDED = ("{robot}/cmd_vel", "{robot}/nav/goal", "{robot}/nav/cancel", "svc/item_assessment", "svc/random_goal",
