@@ -23,6 +23,7 @@ import contextlib
 import inspect
 import itertools
 import logging
+import threading
 import time
 from collections import deque
 from collections.abc import AsyncIterator, Awaitable, Callable
@@ -298,8 +299,11 @@ Handler = Callable[[M], "Awaitable[BaseModel] | BaseModel"]
 class Bus:
     """One zenoh session with typed helpers. Create it inside a running event loop."""
 
-    def __init__(self, session: zenoh.Session, namespace: str = keys.DEFAULT_NAMESPACE) -> None:
+    def __init__(self, session: zenoh.Session, namespace: str = keys.DEFAULT_NAMESPACE, owns_session: bool = True) -> None:
+        """`owns_session`: close() closes the session too; False for services composed in one
+        process, each with its own Bus over the process's one session (runtime.serve_composed)."""
         self.session = session
+        self.owns_session = owns_session
         self.namespace = namespace
         self.loop = asyncio.get_running_loop()
         self.rejections = RateLimitedLog(logging.getLogger("auro.bus.rejected"))
@@ -380,6 +384,7 @@ class Bus:
     def _hand_over(self, on_payload: Callable[[str, bytes], None]) -> Any:
         loop = self.loop
         pending = self._pending
+        loop_thread = threading.get_ident()  # a Bus is made on its loop's thread
 
         def callback(sample: zenoh.Sample) -> None:
             # zenoh thread: copy out and hand over, nothing more (the loop may be closing).
@@ -389,7 +394,12 @@ class Bus:
             if not self._scheduled:
                 self._scheduled = True
                 try:
-                    loop.call_soon_threadsafe(self._dispatch)
+                    if threading.get_ident() == loop_thread:
+                        # Local delivery (a publisher of this process, composed services): the
+                        # put runs this on the loop's thread; no wake-up through the self-pipe.
+                        loop.call_soon(self._dispatch)
+                    else:
+                        loop.call_soon_threadsafe(self._dispatch)
                 except RuntimeError:
                     self._scheduled = False
 
@@ -586,4 +596,5 @@ class Bus:
         for kept in self._kept.values():
             with contextlib.suppress(Exception):
                 kept.undeclare()  # type: ignore[no-untyped-call]
-        await asyncio.to_thread(self.session.close)
+        if self.owns_session:
+            await asyncio.to_thread(self.session.close)

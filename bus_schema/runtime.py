@@ -16,7 +16,8 @@ import re
 import signal
 import socket
 import sys
-from collections.abc import Callable, Coroutine
+from collections.abc import Callable, Coroutine, Iterator, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import zenoh
@@ -119,13 +120,49 @@ async def refusal(settings: ZenohSettings, log: logging.Logger) -> str:
         await asyncio.sleep(PROBE_PERIOD)
 
 
+@dataclass(frozen=True)
+class Part:
+    """One service as its `main()` hands it to `run`: its session settings, its process name
+    (its liveliness token `alive/{process}`) and its coroutine."""
+
+    settings: ZenohSettings
+    process: str
+    main: Callable[[Bus, asyncio.Event], Coroutine[Any, Any, None]]
+
+
+_collected: list[Part] | None = None
+
+
+@contextlib.contextmanager
+def collecting() -> Iterator[list[Part]]:
+    """Within this block `run` does not run a service but appends its Part to the list yielded:
+    how `deploy.compose` gathers several services' `main(argv)` into one process."""
+    global _collected
+    parts: list[Part] = []
+    _collected = parts
+    try:
+        yield parts
+    finally:
+        _collected = None
+
+
 async def serve_forever(
     settings: ZenohSettings,
     process: str,
     main: Callable[[Bus, asyncio.Event], Coroutine[Any, Any, None]],
 ) -> int:
     """Run `main` on a fresh Bus until it ends or a signal asks to stop; returns the exit code."""
+    return await serve_composed(process, [Part(settings, process, main)])
+
+
+async def serve_composed(process: str, parts: Sequence[Part]) -> int:
+    """Run every part in this one process, on one zenoh session (the first part's settings),
+    each with its own Bus over it and its own liveliness token, until all end or a signal asks
+    to stop. A part that fails ends them all (exit 1): the runner restarts the process as one.
+    With more than one part the process also holds the token `alive/{process}`, declared once
+    every part has started."""
     log = logging.getLogger(f"auro.{process}")
+    settings = parts[0].settings
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -152,27 +189,54 @@ async def serve_forever(
             logging.shutdown()
             os._exit(0)
         bus = opening.result()
-        bus.declare_token(keys.alive(process))
-        task: asyncio.Task[None] = asyncio.create_task(main(bus, stop), name=process)
+        buses = [bus] + [Bus(bus.session, part.settings.namespace, owns_session=False) for part in parts[1:]]
+        for extra in reversed(buses[1:]):
+            stack.push_async_callback(extra.close)  # before the session's own bus closes it
+        tasks = [asyncio.create_task(part.main(b, stop), name=part.process) for part, b in zip(parts, buses, strict=True)]
+        # Each main runs to its first wait (where services declare their queryables and
+        # subscriptions) before its token says it is alive.
+        await asyncio.sleep(0)
+        for part, part_bus in zip(parts, buses, strict=True):
+            part_bus.declare_token(keys.alive(part.process))
+        if len(parts) > 1:
+            bus.declare_token(keys.alive(process))
         stopper = asyncio.create_task(stop.wait())
-        await asyncio.wait({task, stopper}, return_when=asyncio.FIRST_COMPLETED)
+        pending: set[asyncio.Task[None]] = set(tasks)
+        failed = False
+        while pending and not failed:
+            done, _ = await asyncio.wait(pending | {stopper}, return_when=asyncio.FIRST_COMPLETED)
+            if stopper in done:
+                break
+            for task in done:
+                pending.discard(task)
+                if not task.cancelled() and task.exception() is not None:
+                    failed = True
         stopper.cancel()
-        if not task.done():
-            task.cancel()
-        try:
-            await task
-        except asyncio.CancelledError:
-            if not stop.is_set():
-                raise
-        except Exception:
-            log.exception("%s failed", process)
-            return 1
+        for task in tasks:
+            if not task.done():
+                task.cancel()
+        code = 0
+        for task in tasks:
+            try:
+                await task
+            except asyncio.CancelledError:
+                if not stop.is_set() and not failed:
+                    raise
+            except Exception:
+                log.exception("%s failed", task.get_name())
+                code = 1
+        if code:
+            return code
     log.info("%s stopped", process)
     return 0
 
 
 def run(settings: ZenohSettings, process: str, main: Callable[[Bus, asyncio.Event], Coroutine[Any, Any, None]]) -> int:
-    """Entry point helper for `main()` functions: runs the loop, returns the exit code."""
+    """Entry point helper for `main()` functions: runs the loop, returns the exit code (or,
+    inside `collecting()`, only records the service and returns 0)."""
+    if _collected is not None:
+        _collected.append(Part(settings, process, main))
+        return 0
     with contextlib.suppress(KeyboardInterrupt):
         return asyncio.run(serve_forever(settings, process, main))
     return 130

@@ -31,7 +31,7 @@ from bus_schema.keys import DEFAULT_NAMESPACE
 from bus_schema.messages import Clock, EStop, EStopState
 from bus_schema.world import MAX_ROBOTS, occupancy_grid, robot_ids
 from bus_schema.zconfig import DEFAULT_PORT, ZenohSettings
-from deploy import procfile, referee
+from deploy import compose, procfile, referee
 from deploy.argtypes import count
 from deploy.argtypes import non_negative as _non_negative
 from deploy.argtypes import positive_seconds as _positive_seconds
@@ -128,6 +128,12 @@ def _register_up(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
         action="store_true",
         help="exact lock step: the simulator never runs ahead of the robots' loops (repeatable runs, about 40%% slower)",
     )
+    p.add_argument(
+        "--compose",
+        action="store_true",
+        help="run each robot's controller, pose and nav planner in one process, and the light services in one "
+        "(deploy/compose.py); default: one process per service",
+    )
     p.add_argument("--port", type=_port, default=DEFAULT_PORT, help="router port on 127.0.0.1 (default %(default)s)")
     p.add_argument("--procfile", type=Path, default=procfile.DEFAULT_PROCFILE, help="Procfile to run (default: deploy/Procfile)")
     p.add_argument("--ready-timeout", type=_positive_seconds, default=90.0, help="wall seconds for services to come up")
@@ -203,6 +209,7 @@ def build_summary(
         "obstacles": not args.no_obstacles,
         "odom_noise": args.odom_noise,
         "lockstep": args.lockstep,
+        "compose": getattr(args, "compose", False),
         "sim_seconds": round(sim_seconds, 4),
         "wall_seconds": round(wall, 3),
         "real_time_factor": round(sim_seconds / wall, 4) if wall > 0 else 0.0,
@@ -252,6 +259,9 @@ def cmd_up(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         return 1
     if not any(s.name == SIMULATOR for s in runnable):
         parser.error(f"--procfile: {args.procfile} has no {SIMULATOR!r} entry")
+
+    if getattr(args, "compose", False):
+        runnable = compose.groups(runnable, robot_ids(args.robots))
 
     clean_outputs(out)
     console = Console() if sys.stdout.isatty() else None
