@@ -45,6 +45,8 @@ class TestNames:
             (["/x/.venv/bin/auro", "bench", "profile"], "auro bench"),
             (["python3", "-m", "services.controller", "--robots", "2", "--robot=robot2"], "controller-robot2"),
             (["python3", "-u", "-m", "services.pose", "--robot", "robot3"], "pose-robot3"),
+            ([sys.executable, "-m", "deploy.compose", "robot2", "--", "services.pose", "--robot", "robot2"], "composed-robot2"),
+            ([sys.executable, "-m", "deploy.compose", "services", "--", "services.logger"], "composed-services"),
             (["/bin/sh", "-c", "sleep 1"], "sh"),
             ([], None),
         ],

@@ -69,8 +69,8 @@ NOTES = (
 def process_name(cmdline: Sequence[str]) -> str | None:
     """The runner's name of the process with this command line: the module after `-m` (its last
     dotted part, as the Procfile names entries), plus `-ROBOT` after `--robot ROBOT`;
-    `deploy.cli SUB` (or the `auro` console script) is `auro SUB`; otherwise the program's file
-    name. None for an empty command line (a zombie, or no permission)."""
+    `deploy.cli SUB` (or the `auro` console script) is `auro SUB`; `deploy.compose GROUP` is
+    `composed-GROUP`; otherwise the program's file name. None for an empty command line (a zombie, or no permission)."""
     if not cmdline:
         return None
     args = list(cmdline)
@@ -89,6 +89,9 @@ def process_name(cmdline: Sequence[str]) -> str | None:
     if module == "deploy.cli":
         sub = next((r for r in rest if not r.startswith("-")), None)
         return f"auro {sub}" if sub else "auro"
+    if module == "deploy.compose":
+        # `auro up --compose`: the group is the runner's name (`robot1`, `services`)
+        return f"composed-{rest[0]}" if rest and not rest[0].startswith("-") else "composed"
     name = module.rsplit(".", 1)[-1]
     robot = _flag_value(rest, "--robot")
     return f"{name}-{robot}" if robot else name
