@@ -130,6 +130,22 @@ class TestPlan:
         assert not mission.reusable(spec, here | {"dirty": True})
         assert not mission.reusable(spec, {"revision": None, "dirty": None})
 
+    def test_a_configuration_with_violations_fails_the_benchmark(self, tmp_path: Path) -> None:
+        """Any referee violation in a configuration's runs is a failure line; none, or runs
+        made before the referee, are not."""
+        base = {"exit_code": 0, "robots": 1, "duration": 30.0, "strategy": "seed", "sim_seconds": 30.0, "wall_seconds": 5.0,
+                "real_time_factor": 6.0, "score": 0,
+                "items": {c: {"count": 0, "value": 0} for c in ("RED", "GREEN", "BLUE")}}  # fmt: skip
+        for seed, referee in ((1, {"violations": 0, "contacts": 0}), (2, {"violations": 2, "contacts": 1}), (3, None)):
+            folder = tmp_path / "runs" / f"seed-r1-s{seed}"
+            folder.mkdir(parents=True)
+            summary = base | {"seed": seed} | ({"referee": referee} if referee else {})
+            (folder / "summary.json").write_text(json.dumps(summary), encoding="utf-8")
+        runs, _ = results.load_runs(tmp_path / "runs")
+        problems = mission.referee_problems(results.aggregate(runs))
+        assert len(problems) == 1 and "2 rule violation(s) in seed x 1" in problems[0]
+        assert mission.referee_problems(results.aggregate([r for r in runs if r.seed != 2])) == []
+
 
 @pytest.mark.slow
 class TestRealBenchmark:
@@ -146,3 +162,4 @@ class TestRealBenchmark:
         assert (tmp_path / "score_vs_time.png").read_bytes()[:4] == b"\x89PNG"
         meta = json.loads((tmp_path / "bench.json").read_text(encoding="utf-8"))
         assert meta["seeds"] == [100] and meta["failed"] == []
+        assert run.violations == 0 and meta["git"]["revision"] == run.revision.removesuffix("+dirty")

@@ -195,7 +195,21 @@ def cmd_mission(args: argparse.Namespace, parser: argparse.ArgumentParser) -> in
     print(f"{len(todo)} mission(s) in {wall:.0f} s wall")
     print(f"table  {out / 'table.md'}  {out / 'table.csv'}\nfigure {out / 'score_vs_time.png'}")
     failed = [o for o in outcomes if not o.ok]
-    return 1 if failed or not rows else 0
+    violated = referee_problems(rows)
+    for problem in violated:
+        print(f"bench mission: {problem}", file=sys.stderr)
+    return 1 if failed or violated or not rows else 0
+
+
+def referee_problems(rows: Sequence[results.Row]) -> list[str]:
+    """One line per configuration whose runs broke the arena's rules: a benchmark with any
+    violation fails, its figures are not those of the rules' world."""
+    return [
+        f"the referee saw {row.violations} rule violation(s) in {row.strategy} x {row.robots} robot(s); "
+        "re-check a run with `auro referee OUT/runs/<run>`"
+        for row in rows
+        if row.violations
+    ]
 
 
 def cmd_report(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
