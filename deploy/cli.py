@@ -31,7 +31,7 @@ from bus_schema.keys import DEFAULT_NAMESPACE
 from bus_schema.messages import Clock, EStop, EStopState
 from bus_schema.world import MAX_ROBOTS, occupancy_grid, robot_ids
 from bus_schema.zconfig import DEFAULT_PORT, ZenohSettings
-from deploy import compose, procfile, referee
+from deploy import compose, introspect, procfile, referee
 from deploy.argtypes import count
 from deploy.argtypes import non_negative as _non_negative
 from deploy.argtypes import positive_seconds as _positive_seconds
@@ -438,6 +438,7 @@ COMMANDS: list[Callable[[argparse._SubParsersAction[argparse.ArgumentParser]], N
     _register_chaos,
     referee.register,
     _register_fuzz,
+    introspect.register,
 ]
 
 
