@@ -42,6 +42,7 @@ from pydantic.fields import FieldInfo
 
 from bus_schema import registry
 from bus_schema.bus import Bus
+from bus_schema.clock import Clock as SimClock
 from bus_schema.codec import ENCODING, MAX_PAYLOAD, DecodeError, decode, encode
 from bus_schema.keys import DEFAULT_NAMESPACE
 from bus_schema.messages import (
@@ -466,10 +467,13 @@ async def query_reply(bus: Bus, rel: str, payload: bytes, timeout: float = 2.0) 
         with contextlib.suppress(RuntimeError):
             loop.call_soon_threadsafe(settle, "NO_REPLY", b"")
 
-    bus.session.get(
-        bus.key(rel), zenoh.handlers.Callback(on_reply, on_drop), payload=payload, encoding=ENCODING, timeout=timeout,
-        target=zenoh.QueryTarget.BEST_MATCHING,
-    )  # fmt: skip
+    try:
+        bus.session.get(
+            bus.key(rel), zenoh.handlers.Callback(on_reply, on_drop), payload=payload, encoding=ENCODING, timeout=timeout,
+            target=zenoh.QueryTarget.BEST_MATCHING,
+        )  # fmt: skip
+    except zenoh.ZError:  # the session closed under a query still queued (the mission ended)
+        return "NO_REPLY", b""
     try:
         return await asyncio.wait_for(done, timeout + 0.5)
     except TimeoutError:
@@ -483,7 +487,8 @@ class Fuzzer:
 
     Each kind's corpus holds at most `corpus` distinct draws per message type, cycled when a
     target gets more (drawing 10,000 examples of each type would take longer than the mission).
-    Up to `concurrency` queries are in flight at once."""
+    Up to `concurrency` queries are in flight at once on each queryable, so a slow one (the
+    simulator answering item log histories between steps) does not hold up the others."""
 
     def __init__(
         self, robots: int, per_key: int = 12, seed: int = 0, rounds: int = 6, *, hostile_keys: Collection[str] | None = None,
@@ -494,7 +499,8 @@ class Fuzzer:
         self.rounds = rounds
         self.hostile_keys = None if hostile_keys is None else frozenset(hostile_keys)
         self.stats = FuzzStats()
-        self._in_flight = asyncio.Semaphore(concurrency)
+        self._concurrency = concurrency
+        self._in_flight: dict[str, asyncio.Semaphore] = {}
         self._queries: set[asyncio.Task[None]] = set()
         n = min(per_key, corpus)
         types_ = sorted({t.message_type for t in self.targets}, key=lambda m: m.__name__)
@@ -530,7 +536,8 @@ class Fuzzer:
         return self.stats
 
     async def _query(self, bus: Bus, target: Target, hostile_: bool, payload: bytes) -> None:
-        async with self._in_flight:
+        in_flight = self._in_flight.setdefault(target.rel, asyncio.Semaphore(self._concurrency))
+        async with in_flight:
             code, body = await query_reply(bus, target.rel, payload)
         st_ = self.stats
         if not hostile_:
@@ -626,7 +633,13 @@ async def fuzz_mission(options: Any, fuzzer: Fuzzer, start: float = 3.0, end_mar
     done: list[FuzzStats] = []
 
     async def fuzz(bus: Bus, chaos: Chaos) -> None:
-        done.append(await fuzzer.run(bus, lambda: chaos.monitor.sim_time, start=start, end=options.duration - end_margin))
+        # Its own guarded clock, not the monitor's newest sample: the fuzzer forges clock samples
+        # too, and one stamped far ahead would set off every remaining round at once.
+        clock = SimClock(bus)
+        try:
+            done.append(await fuzzer.run(bus, lambda: clock.now, start=start, end=options.duration - end_margin))
+        except zenoh.ZError as exc:  # the mission ended and closed the session under a put
+            log.warning("fuzzer stopped after %d payloads: %s", fuzzer.stats.total, exc)
 
     report = await run_chaos(options, extra=fuzz)
     refusals: dict[str, int] = {}
@@ -650,6 +663,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--robots", type=count(1, MAX_ROBOTS), default=1, help="fleet size (default %(default)s)")
     p.add_argument("--duration", type=positive_seconds, default=120.0, help="mission length [sim s] (default %(default)g)")
     p.add_argument("--seed", type=int, default=0, help="item placement and corpus seed (default %(default)s)")
+    p.add_argument("--speed", default="max", help="real-time factor or max, as `auro up` (default %(default)s)")
     p.add_argument("--strategy", default="fleet", help="controller strategy, as `auro up` (default %(default)s)")
     p.add_argument("--rounds", type=count(1, 10**4), default=20, help="bursts spread over the mission (default %(default)s)")
     p.add_argument(
@@ -671,7 +685,7 @@ def cmd_fuzz(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     namespace = os.environ.get("AURO_NAMESPACE", DEFAULT_NAMESPACE)
     options = ChaosOptions(
         out=args.out.expanduser().resolve(), duration=args.duration, kills=0, robots=args.robots, seed=args.seed,
-        port=args.port, namespace=namespace, strategy=args.strategy, verify_recording=False,
+        port=args.port, namespace=namespace, strategy=args.strategy, verify_recording=False, speed=args.speed,
     )  # fmt: skip
     started = time.monotonic()
     fuzzer = Fuzzer(args.robots, per_key=args.per_key, seed=args.seed, rounds=args.rounds, corpus=args.corpus)
@@ -681,9 +695,15 @@ def cmd_fuzz(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     out = sys.stdout
     out.write(f"corpora drawn in {drawn - started:.1f} s; mission {run.report.sim_seconds:.1f} sim s in {wall:.1f} s wall, "
               f"exit {run.report.result.exit_code} ({run.report.result.reason}), score {run.report.score}\n")  # fmt: skip
+    # The line above reads the bus's newest clock and item log, which the fuzzer forges too; the
+    # simulator's own log says where the mission ended and what it scored.
+    sim_log = options.out / "logs" / "simulator.log"
+    said = [ln for ln in sim_log.read_text(errors="replace").splitlines() if "mission over" in ln] if sim_log.exists() else []
+    out.write(f"simulator: {said[-1].split('| ', 1)[-1] if said else 'no mission-over line'}\n")
     stats = run.stats
     if stats is None:
-        out.write("the mission ended before the fuzzer finished: raise --duration or lower --per-key\n")
+        out.write(f"the mission ended before the fuzzer finished ({fuzzer.stats.total} of "
+                  f"{len(fuzzer.targets) * args.per_key} sent): raise --duration or lower --speed or --per-key\n")  # fmt: skip
         return 1
     out.write(f"{'target':<34} {'sent':>8} {'hostile':>8}  answers\n")
     for target in fuzzer.targets:
@@ -699,7 +719,7 @@ def cmd_fuzz(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     out.write(f"crashes (tracebacks in logs): {sum(crashed.values())} {crashed}\n")
     out.write(f"restarts: {sum(run.restarted.values())} {run.restarted}\n")
     out.write(f"malformed queries answered OK: {len(stats.bad_replies)}; "
-              f"unreachable goals accepted: {len(stats.accepted_goals)}\n")
+              f"unreachable goals accepted: {len(stats.accepted_goals)}\n")  # fmt: skip
     for line in (stats.bad_replies + stats.accepted_goals)[:5]:
         out.write(f"  {line}\n")
     low = [t.rel for t in fuzzer.targets if stats.puts[t.rel] + stats.queries[t.rel] < args.per_key]
@@ -707,4 +727,3 @@ def cmd_fuzz(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         out.write(f"targets below {args.per_key}: {', '.join(low)}\n")
     out.write(("OK" if run.ok and not low else "FAILED") + "\n")
     return 0 if run.ok and not low else 1
-
