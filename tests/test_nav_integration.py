@@ -254,8 +254,8 @@ class TestNavigateToPose:
         assert stack.watch[robot].collisions == 0
 
     async def test_bad_and_unreachable_goals_end_with_the_right_code(self, stack_factory, bus: Bus) -> None:  # type: ignore[no-untyped-def]
-        """Off the map and malformed goals are refused; goals in an obstacle or behind a wall abort
-        GOAL_OCCUPIED; a new goal preempts the old one."""
+        """Off the map, malformed, in an obstacle and behind a wall: refused with a reason; a new
+        goal preempts the old one."""
         stack: Stack = stack_factory(1)
         await stack.start()
         robot = "robot1"
@@ -265,9 +265,10 @@ class TestNavigateToPose:
             await bus.query(keys.nav_goal(robot), NavCancel(goal_id="x"), NavGoalResponse)
         assert err.value.code == "BAD_REQUEST"
         for goal_id, x, y in (("cylinder", 1.0, 1.0), ("behind_wall", -4.2, 0.0)):
-            assert (await stack.goal(robot, NavGoal(goal_id=goal_id, x=x, y=y, xy_tolerance=0.05))).accepted
-            final = await stack.final(robot, goal_id, 10)
-            assert (final.state, final.reason) == (NavState.ABORTED, NavReason.GOAL_OCCUPIED), final
+            # Nothing of the static map is free within the tolerance: refused at once, with the
+            # reason (the GOAL_OCCUPIED abort, for goals the live costmap takes, is in test_nav_control).
+            refused = await stack.goal(robot, NavGoal(goal_id=goal_id, x=x, y=y, xy_tolerance=0.05))
+            assert not refused.accepted and "cannot be reached" in refused.reason, refused
         assert (await stack.goal(robot, NavGoal(goal_id="first", x=0.0, y=0.0))).accepted
         assert (await stack.goal(robot, NavGoal(goal_id="second", x=-3.5, y=0.5))).accepted
         final = await stack.final(robot, "first", 10)
