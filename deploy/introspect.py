@@ -281,7 +281,7 @@ class KeyStats:
 class BusSnapshot:
     duration: float  # [s] wall listened
     stats: dict[str, KeyStats]
-    processes: set[str]  # names holding an `alive/{process}` token
+    processes: set[str]  # names that held an `alive/{process}` token while it listened
 
 
 def _process_names(tokens: set[str]) -> set[str]:
@@ -304,13 +304,15 @@ async def snapshot(bus: Bus, duration: float) -> BusSnapshot:
                 stat.error = str(exc)
 
     alive = bus.alive(keys.ALL_ALIVE)
+    seen_alive: set[str] = set()  # every token alive at some point of the window
+    alive.listeners.append(lambda token, up: seen_alive.add(token) if up else None)
     sub = subscribe(bus, keys.ALL, on_sample)
     stop = asyncio.Event()
     _stop_on_signals(stop)
     with contextlib.suppress(TimeoutError):
         await asyncio.wait_for(stop.wait(), duration)
     sub.undeclare()
-    return BusSnapshot(duration, stats, _process_names(alive.tokens))
+    return BusSnapshot(duration, stats, _process_names(seen_alive | alive.tokens))
 
 
 def _robot_of(rel: str, entry: registry.Entry) -> str | None:
@@ -324,7 +326,11 @@ def _live(kinds: Sequence[str], robot: str | None, processes: set[str]) -> list[
 
 
 def _publishers(entry: registry.Entry, rel: str, processes: set[str]) -> str:
-    live = _live(entry.publishers, _robot_of(rel, entry), processes)
+    if "{participant}" in entry.key:  # `pace/pose-robot1` is put by the process `pose-robot1`
+        name = rel.rsplit("/", 1)[-1]
+        live = [name] if name in processes else []
+    else:
+        live = _live(entry.publishers, _robot_of(rel, entry), processes)
     return f"{','.join(entry.publishers)} (alive: {','.join(live) if live else 'none'})"
 
 

@@ -110,6 +110,7 @@ class TestTopics:
         """A key published at a known rate is listed with its registry type, a rate near the
         published one, rate x size bandwidth, and the registry's publishers; an unknown key and
         invalid samples are flagged."""
+        bus.declare_token(keys.alive("pose-robot1"))  # as the pose process of robot1 does
         async with publishing(bus) as sent:
             run = await auro(proc_env, "topics", "--duration", "2", "--port", str(router_port))
             published = sent.rate()
@@ -119,7 +120,9 @@ class TestTopics:
         assert 0.3 * published <= float(hz) <= 3 * published, (hz, published)
         assert min(sent.sizes) * float(hz) * 0.99 <= float(bw) <= max(sent.sizes) * float(hz) * 1.01
         assert int(n) >= 2 and bad == "0"
-        assert publishers[0] == "pose" and "(alive: none)" in " ".join(publishers)  # no pose process here
+        assert publishers == ["pose", "(alive:", "pose-robot1)"]
+        assert row(run.out, "robot2/pose")[6:] == ["pose", "(alive:", "none)"]
+        assert "processes alive: pose-robot1" in run.out
 
         assert row(run.out, "robot1/items")[1] == "ItemList"
         robot2 = row(run.out, "robot2/pose")
