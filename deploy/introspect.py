@@ -410,7 +410,7 @@ def cmd_topics(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int
         text = asyncio.run(_topics(args.port, args.duration))
     except (zenoh.ZError, ConfigError) as exc:
         return _fail("topics", str(exc))
-    sys.stdout.write(text + "\n")
+    _write(text + "\n")
     return 0
 
 
@@ -464,8 +464,13 @@ async def echo(bus: Bus, request: EchoRequest, entries: Sequence[registry.Entry]
         except (DecodeError, KeyError) as exc:
             err.write(f"auro echo: {sample.key}: {exc.args[0] if isinstance(exc, KeyError) else exc}\n")
             return
-        out.write(f"{sample.key}: {text}\n" if prefix else f"{text}\n")
-        out.flush()
+        try:
+            out.write(f"{sample.key}: {text}\n" if prefix else f"{text}\n")
+            out.flush()
+        except BrokenPipeError:  # the reader went away (`| head`): done, not a failure
+            _quiet_stdout()
+            stop.set()
+            return
         printed += 1
         if request.count is not None and printed >= request.count:
             stop.set()
@@ -565,11 +570,27 @@ def cmd_call(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         return _fail("call", f"{args.key}: error reply {exc.code}: {exc.detail}")
     except (zenoh.ZError, ConfigError) as exc:
         return _fail("call", str(exc))
-    sys.stdout.write(reply.model_dump_json() + "\n")
+    _write(reply.model_dump_json() + "\n")
     return 0
 
 
 # --- registration ------------------------------------------------------------------------------
+
+
+def _quiet_stdout() -> None:
+    """Point stdout at /dev/null once its reader is gone, so the interpreter's final flush does
+    not raise BrokenPipeError again."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    os.close(devnull)
+
+
+def _write(text: str) -> None:
+    try:
+        sys.stdout.write(text)
+        sys.stdout.flush()
+    except BrokenPipeError:
+        _quiet_stdout()
 
 
 def _refuse(command: str, why: str) -> int:

@@ -7,6 +7,7 @@ import asyncio
 import contextlib
 import json
 import math
+import os
 import subprocess
 import sys
 import time
@@ -175,6 +176,29 @@ class TestEcho:
         # Invalid and valid samples alternate: at least one came between the first and the third.
         assert "auro echo: robot2/pose: not a valid RobotPose: x: Input should be less than or equal to 10" in run.err
         assert "Traceback" not in run.err
+
+    async def test_closed_pipe_ends_it_quietly(self, bus: Bus, proc_env: dict[str, str], router_port: int) -> None:
+        """When its reader goes away (`| head -1`), echo exits 0 without a traceback."""
+        read_end, write_end = os.pipe()
+        async with publishing(bus):
+            proc = await asyncio.create_subprocess_exec(
+                sys.executable, "-m", "deploy.cli", "echo", "robot1/pose", "--port", str(router_port),
+                cwd=ROOT, env=proc_env, stdout=write_end, stderr=asyncio.subprocess.PIPE,
+            )  # fmt: skip
+            os.close(write_end)
+            try:
+                with os.fdopen(read_end, "rb") as reader:
+                    first = await asyncio.to_thread(reader.readline)
+                RobotPose.model_validate_json(first)  # and the reader's end is closed
+                assert proc.stderr is not None
+                err = await asyncio.wait_for(proc.stderr.read(), 60)
+                code = await asyncio.wait_for(proc.wait(), 60)
+            finally:
+                if proc.returncode is None:
+                    proc.kill()
+                    await proc.wait()
+        assert code == 0, err
+        assert b"Traceback" not in err and b"BrokenPipe" not in err
 
     async def test_kept_key_gets_the_latched_sample(self, bus: Bus, proc_env: dict[str, str], router_port: int) -> None:
         """A key published with a cache (sim/estop) is echoed to a late reader."""
