@@ -57,11 +57,11 @@ async def record(bus: Bus, out: Path, stop: asyncio.Event) -> None:
         def refuse(msg: ItemLog, why: str) -> None:
             nonlocal replayed
             if why != "logged":
-                refused.warning("implausible", "dropped item log at sim %.3f s: %s", msg.stamp, why)
+                refused.warning("implausible", "dropped item log at sim %.6g s: %s", msg.stamp, why)
             elif recovered is not None and msg.stamp <= recovered + 1e-3:
                 replayed += 1
             else:  # older than a row written already: it came too late to keep the file in order
-                refused.warning("late", "item log at sim %.3f s arrived after newer rows; not logged", msg.stamp)
+                refused.warning("late", "item log at sim %.6g s arrived after newer rows; not logged", msg.stamp)
 
         start_counter = csv.counter
 
