@@ -69,13 +69,34 @@ def count(low: int, high: int) -> argparse._ActionType:
     return parse
 
 
-def positive_seconds(text: str) -> float:
+def _positive(text: str, unit: str) -> float:
     try:
         value = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a number of sim seconds, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"must be a number of {unit}, got {text!r}") from None
     if not math.isfinite(value) or value <= 0:
-        raise argparse.ArgumentTypeError(f"must be a positive, finite number of sim seconds, got {text}")
+        raise argparse.ArgumentTypeError(f"must be a positive, finite number of {unit}, got {text}")
+    return value
+
+
+def positive_seconds(text: str) -> float:
+    """A positive, finite number of sim seconds."""
+    return _positive(text, "sim seconds")
+
+
+def positive_wall_seconds(text: str) -> float:
+    """A positive, finite number of wall seconds."""
+    return _positive(text, "wall seconds")
+
+
+def port(text: str) -> int:
+    """A TCP port number, 1..65535."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a TCP port number, got {text!r}") from None
+    if not 1 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"must be 1..65535, got {value}")
     return value
 
 

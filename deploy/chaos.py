@@ -705,8 +705,9 @@ def format_report(report: ChaosReport, planned: int) -> str:
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    from deploy.argtypes import positive_seconds as _positive_seconds  # noqa: PLC0415  (see run_chaos)
-    from deploy.cli import _port, _robots  # noqa: PLC0415
+    from deploy.argtypes import port as _port  # noqa: PLC0415  (see run_chaos)
+    from deploy.argtypes import positive_seconds as _positive_seconds  # noqa: PLC0415
+    from deploy.cli import _robots  # noqa: PLC0415
 
     p = sub.add_parser(
         "chaos",

@@ -34,6 +34,7 @@ from bus_schema.zconfig import DEFAULT_PORT, ZenohSettings
 from deploy import compose, introspect, procfile, referee
 from deploy.argtypes import count
 from deploy.argtypes import non_negative as _non_negative
+from deploy.argtypes import port as _port
 from deploy.argtypes import positive_seconds as _positive_seconds
 from deploy.argtypes import speed as _speed
 from deploy.progress import MissionMonitor, PlainDisplay, RichDisplay, show
@@ -58,16 +59,6 @@ Command = Callable[[argparse.Namespace, argparse.ArgumentParser], int]
 
 
 _robots = count(1, MAX_ROBOTS)
-
-
-def _port(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a TCP port number, got {text!r}") from None
-    if not 1 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"must be 1..65535, got {value}")
-    return value
 
 
 def _word(text: str) -> str:

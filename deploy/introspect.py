@@ -12,7 +12,6 @@ import argparse
 import asyncio
 import contextlib
 import json
-import math
 import os
 import signal
 import sys
@@ -31,6 +30,7 @@ from bus_schema.bus import Bus, QueryError, QueryTimeout
 from bus_schema.codec import DecodeError, decode
 from bus_schema.keys import DEFAULT_NAMESPACE
 from bus_schema.zconfig import DEFAULT_PORT, ConfigError, ZenohSettings
+from deploy.argtypes import count, port, positive_wall_seconds
 from deploy.runner import port_listening
 
 EXIT_FAILED = 1  # no router, no reply, an error reply, fewer messages than asked for
@@ -42,39 +42,6 @@ CALL_TIMEOUT = 2.0  # [s] wall for a reply
 
 class Refused(Exception):
     """Bad input: the message says what and why; the command exits EXIT_USAGE."""
-
-
-# --- argument types -------------------------------------------------------------------------
-
-
-def _port(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a TCP port number, got {text!r}") from None
-    if not 1 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"must be 1..65535, got {value}")
-    return value
-
-
-def _wall_seconds(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a number of wall seconds, got {text!r}") from None
-    if not math.isfinite(value) or value <= 0:
-        raise argparse.ArgumentTypeError(f"must be a positive, finite number of wall seconds, got {text}")
-    return value
-
-
-def _positive_count(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a whole number >= 1, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
 
 
 # --- keys, types and fields -------------------------------------------------------------------
@@ -605,12 +572,12 @@ def _fail(command: str, why: str) -> int:
 
 def _add_port(p: argparse.ArgumentParser) -> None:
     where = "port of the mission's router on 127.0.0.1 (default %(default)s); namespace from AURO_NAMESPACE"
-    p.add_argument("--port", type=_port, default=DEFAULT_PORT, help=where)
+    p.add_argument("--port", type=port, default=DEFAULT_PORT, help=where)
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("topics", help="list the live keys with their types, rates, bandwidths and publishers")
-    p.add_argument("--duration", type=_wall_seconds, default=TOPICS_DURATION,
+    p.add_argument("--duration", type=positive_wall_seconds, default=TOPICS_DURATION,
                    help="wall seconds to listen (default %(default)s)")  # fmt: skip
     _add_port(p)
     p.set_defaults(func=cmd_topics, subparser=p)
@@ -619,9 +586,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("key", metavar="KEY", help="relative key or pattern, e.g. robot1/pose or */nav/status")
     how_many = p.add_mutually_exclusive_group()
     how_many.add_argument("--once", action="store_true", help="print one message and exit")
-    how_many.add_argument("--count", type=_positive_count, help="exit after N messages")
+    how_many.add_argument("--count", type=count(1, 10**9), help="exit after N messages")
     p.add_argument("--field", help="print only this dotted field, e.g. x or items.0.colour")
-    p.add_argument("--timeout", type=_wall_seconds,
+    p.add_argument("--timeout", type=positive_wall_seconds,
                    help="wall seconds to wait at most; exit 1 if fewer messages than asked arrived")  # fmt: skip
     _add_port(p)
     p.set_defaults(func=cmd_echo, subparser=p)
@@ -629,7 +596,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("call", help="send a typed request to a queryable and print the reply")
     p.add_argument("key", metavar="KEY", help="a queryable's relative key, e.g. svc/random_goal or robot1/nav/cancel")
     p.add_argument("request", metavar="JSON", nargs="?", default="{}", help="the request as JSON (default {})")
-    p.add_argument("--timeout", type=_wall_seconds, default=CALL_TIMEOUT,
+    p.add_argument("--timeout", type=positive_wall_seconds, default=CALL_TIMEOUT,
                    help="wall seconds to wait for the reply (default %(default)s)")  # fmt: skip
     _add_port(p)
     p.set_defaults(func=cmd_call, subparser=p)
