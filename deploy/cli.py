@@ -32,7 +32,7 @@ from bus_schema.messages import Clock, EStop, EStopState
 from bus_schema.world import MAX_ROBOTS, occupancy_grid, robot_ids
 from bus_schema.zconfig import DEFAULT_PORT, ZenohSettings
 from deploy import compose, introspect, procfile, referee
-from deploy.argtypes import count
+from deploy.argtypes import count, positive_wall_seconds
 from deploy.argtypes import non_negative as _non_negative
 from deploy.argtypes import port as _port
 from deploy.argtypes import positive_seconds as _positive_seconds
@@ -127,7 +127,12 @@ def _register_up(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     )
     p.add_argument("--port", type=_port, default=DEFAULT_PORT, help="router port on 127.0.0.1 (default %(default)s)")
     p.add_argument("--procfile", type=Path, default=procfile.DEFAULT_PROCFILE, help="Procfile to run (default: deploy/Procfile)")
-    p.add_argument("--ready-timeout", type=_positive_seconds, default=90.0, help="wall seconds for services to come up")
+    p.add_argument(
+        "--ready-timeout",
+        type=positive_wall_seconds,
+        default=90.0,
+        help="wall seconds for services to come up (default %(default)g)",
+    )
     p.set_defaults(func=cmd_up, subparser=p)
 
 

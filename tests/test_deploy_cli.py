@@ -57,6 +57,7 @@ class TestUpRefusals:
             (["--strategy", "a b"], "--strategy: must be one word"),
             (["--port", "0"], "--port: must be 1..65535"),
             (["--port", "70000"], "--port: must be 1..65535"),
+            (["--ready-timeout", "0"], "--ready-timeout: must be a positive, finite number of wall seconds"),
         ],
     )
     def test_bad_value_is_refused_with_its_reason(
