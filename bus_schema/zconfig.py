@@ -67,6 +67,23 @@ class ZenohSettings:
         )
 
 
+def env_namespace(env: Mapping[str, str] | None = None) -> str:
+    """The key namespace of the mission this process belongs to (AURO_NAMESPACE, else the default)."""
+    return (os.environ if env is None else env).get("AURO_NAMESPACE", DEFAULT_NAMESPACE)
+
+
+def mission_client(port: int, namespace: str | None = None, connect_timeout: float | None = None) -> ZenohSettings:
+    """A tool's client session to the router of a mission on 127.0.0.1:`port`, in `namespace`
+    (default: `env_namespace()`). With `connect_timeout` [s] opening fails after that long
+    instead of waiting for the router without end, as a service does."""
+    extra: dict[str, object] = {}
+    if connect_timeout is not None:
+        extra = {"connect/timeout_ms": int(connect_timeout * 1000), "connect/exit_on_failure": True}
+    return ZenohSettings(
+        connect=(f"tcp/127.0.0.1:{port}",), namespace=env_namespace() if namespace is None else namespace, extra=extra
+    )
+
+
 def router_settings(port: int = DEFAULT_PORT, config_file: Path | None = None) -> ZenohSettings:
     return ZenohSettings(mode="router", connect=(), listen=(f"tcp/127.0.0.1:{port}",), config_file=config_file)
 

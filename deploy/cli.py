@@ -10,7 +10,6 @@ import argparse
 import asyncio
 import json
 import logging
-import os
 import re
 import shutil
 import signal
@@ -27,10 +26,9 @@ from rich.logging import RichHandler
 
 from bus_schema import keys
 from bus_schema.bus import Bus
-from bus_schema.keys import DEFAULT_NAMESPACE
 from bus_schema.messages import Clock, EStop, EStopState
 from bus_schema.world import MAX_ROBOTS, occupancy_grid, robot_ids
-from bus_schema.zconfig import DEFAULT_PORT, ZenohSettings
+from bus_schema.zconfig import DEFAULT_PORT, env_namespace, mission_client
 from deploy import compose, introspect, procfile, referee
 from deploy.argtypes import count, positive_wall_seconds
 from deploy.argtypes import non_negative as _non_negative
@@ -65,10 +63,6 @@ def _word(text: str) -> str:
     if not re.match(r"^[A-Za-z0-9_\-]{1,32}$", text):
         raise argparse.ArgumentTypeError(f"must be one word of letters, digits, _ or -, got {text!r}")
     return text
-
-
-def _namespace() -> str:
-    return os.environ.get("AURO_NAMESPACE", DEFAULT_NAMESPACE)
 
 
 def writable_dir_problem(path: Path) -> str | None:
@@ -266,7 +260,7 @@ def cmd_up(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         log.warning("not available yet, running without %s: module %s cannot be found", spec.name, spec.module)
 
     monitor = MissionMonitor(args.duration)
-    config = RunnerConfig(port=args.port, out=out, namespace=_namespace(), ready_timeout=args.ready_timeout)
+    config = RunnerConfig(port=args.port, out=out, namespace=env_namespace(), ready_timeout=args.ready_timeout)
     runner = Runner(runnable, config, on_bus=monitor.attach)
     log.info(
         "auro up: %d robot(s), %g sim s, seed %d, speed %s, camera %s, %d process(es) -> %s",
@@ -325,12 +319,7 @@ async def publish_estop(
     The command is repeated every ESTOP_RESEND until acknowledged: a fresh session's first put
     can go out before the router has told it about the simulator's subscription.
     """
-    settings = ZenohSettings(
-        connect=(f"tcp/127.0.0.1:{port}",),
-        namespace=namespace,
-        # Fail instead of waiting for the router without end, as services do.
-        extra={"connect/timeout_ms": int(timeout * 1000), "connect/exit_on_failure": True},
-    )
+    settings = mission_client(port, namespace, connect_timeout=timeout)
     loop = asyncio.get_running_loop()
     try:
         async with Bus.open(settings) as bus:
@@ -376,7 +365,7 @@ def cmd_estop(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         return 1
     engaged = args.state == "on"
     try:
-        state = asyncio.run(publish_estop(args.port, _namespace(), engaged, args.source, args.timeout))
+        state = asyncio.run(publish_estop(args.port, env_namespace(), engaged, args.source, args.timeout))
     except EStopFailed as exc:
         print(f"auro estop {args.state}: not applied: {exc}", file=sys.stderr)
         return 1

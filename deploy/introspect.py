@@ -29,7 +29,7 @@ from bus_schema import keys, registry
 from bus_schema.bus import Bus, QueryError, QueryTimeout
 from bus_schema.codec import DecodeError, decode
 from bus_schema.keys import DEFAULT_NAMESPACE
-from bus_schema.zconfig import DEFAULT_PORT, ConfigError, ZenohSettings
+from bus_schema.zconfig import DEFAULT_PORT, ConfigError, ZenohSettings, env_namespace, mission_client
 from deploy.argtypes import count, port, positive_wall_seconds
 from deploy.runner import port_listening
 
@@ -47,17 +47,9 @@ class Refused(Exception):
 # --- keys, types and fields -------------------------------------------------------------------
 
 
-def _namespace() -> str:
-    return os.environ.get("AURO_NAMESPACE", DEFAULT_NAMESPACE)
-
-
 def _settings(port: int) -> ZenohSettings:
-    return ZenohSettings(
-        connect=(f"tcp/127.0.0.1:{port}",),
-        namespace=_namespace(),
-        # Fail instead of waiting for the router without end, as `auro estop` does.
-        extra={"connect/timeout_ms": int(CONNECT_TIMEOUT * 1000), "connect/exit_on_failure": True},
-    )
+    # Fail instead of waiting for the router without end, as `auro estop` does.
+    return mission_client(port, connect_timeout=CONNECT_TIMEOUT)
 
 
 def _is_pattern(rel: str) -> bool:
@@ -457,7 +449,7 @@ async def echo(bus: Bus, request: EchoRequest, entries: Sequence[registry.Entry]
 
 
 def cmd_echo(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    namespace = _namespace()
+    namespace = env_namespace()
     try:
         entries, path = check_echo(args.key, args.field, namespace)
     except Refused as exc:
@@ -519,7 +511,7 @@ async def call(bus: Bus, key: str, entry: registry.Entry, request: BaseModel, ti
 
 def cmd_call(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     try:
-        entry, request = check_call(args.key, args.request, _namespace())
+        entry, request = check_call(args.key, args.request, env_namespace())
     except Refused as exc:
         return _refuse("call", str(exc))
     if not port_listening(args.port):

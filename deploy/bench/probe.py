@@ -28,7 +28,6 @@ from pydantic import BaseModel, ConfigDict
 from bus_schema import keys, runtime
 from bus_schema.bus import Bus, Envelope, QueryError
 from bus_schema.codec import encode
-from bus_schema.keys import DEFAULT_NAMESPACE
 from bus_schema.messages import (
     Clock,
     FsmState,
@@ -40,7 +39,7 @@ from bus_schema.messages import (
     RandomGoalReply,
     RandomGoalRequest,
 )
-from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_from_args
+from bus_schema.zconfig import add_zenoh_args, mission_client, settings_from_args
 from deploy.runner import port_listening
 
 PEER = "bench_probe_peer"
@@ -97,14 +96,6 @@ async def _peer(bus: Bus, stop: asyncio.Event) -> None:
 
     bus.serve(REPORT, CountRequest, report)
     await stop.wait()
-
-
-def mission_namespace() -> str:
-    return os.environ.get("AURO_NAMESPACE", DEFAULT_NAMESPACE)
-
-
-def settings_for(port: int, namespace: str) -> ZenohSettings:
-    return ZenohSettings(connect=(f"tcp/127.0.0.1:{port}",), namespace=namespace)
 
 
 async def wait_listening(port: int, timeout: float = 60.0) -> None:
@@ -229,11 +220,11 @@ async def measure_bus(port: int, sizes: ProbeSizes, *, mission: bool) -> BusFigu
     namespace = f"probe{uuid.uuid4().hex[:8]}"
     await wait_listening(port)
     if mission:
-        async with Bus.open(settings_for(port, mission_namespace())) as mbus:
+        async with Bus.open(mission_client(port)) as mbus:
             await mbus.latest(keys.CLOCK, Clock).first(120.0)
     peer = await asyncio.to_thread(_start_peer, port, namespace)
     try:
-        async with Bus.open(settings_for(port, namespace)) as bus:
+        async with Bus.open(mission_client(port, namespace)) as bus:
             await bus.alive(keys.ALL_ALIVE).wait_for(lambda t: keys.alive(PEER) in t, 30)
             await asyncio.sleep(0.5)  # the peer's subscriptions reach the router
             await bus.query(REPORT, CountRequest(key="warmup"), CountReply, timeout=10)
@@ -244,7 +235,7 @@ async def measure_bus(port: int, sizes: ProbeSizes, *, mission: bool) -> BusFigu
             )
         assessment = None
         if mission:
-            async with Bus.open(settings_for(port, mission_namespace())) as mbus:
+            async with Bus.open(mission_client(port)) as mbus:
                 with contextlib.suppress(QueryError, TimeoutError):
                     assessment = await round_trips(
                         mbus, keys.SVC_ITEM_ASSESSMENT, ItemAssessmentRequest(items=[]), ItemAssessmentReply,
@@ -282,7 +273,7 @@ async def record_transitions(port: int, path: Path) -> None:
     """Append every FSM transition on the mission at `port` to `path` (JSON lines) until
     cancelled. Subscribed as soon as the router listens, before the simulator starts."""
     await wait_listening(port)
-    async with Bus.open(settings_for(port, mission_namespace())) as bus:
+    async with Bus.open(mission_client(port)) as bus:
         sub = bus.reliable(keys.ALL_STATES, FsmState, maxsize=10000)
         with path.open("w", encoding="utf-8") as f:
             async for env in sub:

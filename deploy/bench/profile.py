@@ -34,7 +34,7 @@ from bus_schema import keys
 from bus_schema.codec import DecodeError, decode
 from bus_schema.messages import Clock
 from bus_schema.world import MAX_ROBOTS
-from bus_schema.zconfig import build_config
+from bus_schema.zconfig import build_config, env_namespace, mission_client
 from deploy import argtypes as a
 from deploy import cli
 from deploy.bench import launch, probe
@@ -538,7 +538,7 @@ class Profiler:
         self._clock_seen = asyncio.Event()
         root = await _find_runner(port)
         await probe.wait_listening(port)
-        session = await asyncio.to_thread(zenoh.open, build_config(probe.settings_for(port, self.namespace)))
+        session = await asyncio.to_thread(zenoh.open, build_config(mission_client(port, self.namespace)))
         subscriber = session.declare_subscriber(f"{self.namespace}/**", self._on_sample)  # undeclared by close()
         try:
             while True:
@@ -668,7 +668,7 @@ def cmd_profile(args: argparse.Namespace, parser: argparse.ArgumentParser) -> in
     except ImportError:
         parser.error("needs psutil to read the processes' CPU times: pip install psutil")
 
-    namespace = probe.mission_namespace()
+    namespace = env_namespace()
     profiler = Profiler(namespace)
 
     async def attach(_spec: MissionSpec, port: int) -> None:
