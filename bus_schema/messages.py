@@ -175,8 +175,17 @@ class KeepOut(Message):
     radius: Finite = Field(gt=0.0, le=1.0, description="[m]")
 
 
+# A request's stamp is the client's sim time when it sent it: the navigator applies it at its first
+# tick after that stamp, so a lock-step run does not depend on which of the two loops woke first.
+_REQUEST_STAMP = (
+    "the client's sim time when it sent this [s]; it takes effect at the navigator's first tick after it "
+    "(null: after the navigator's present time)"
+)
+
+
 class NavGoal(Message):
     goal_id: str = Field(min_length=1, max_length=64)
+    stamp: Stamp | None = Field(None, description=_REQUEST_STAMP)
     x: Coord = Field(description="map-frame goal x [m]")
     y: Coord = Field(description="map-frame goal y [m]")
     yaw: Yaw | None = Field(None, description="goal heading [rad]; null = any heading")
@@ -198,6 +207,7 @@ class NavGoalResponse(Message):
 
 class NavCancel(Message):
     goal_id: str | None = Field(None, max_length=64, description="null cancels whatever goal is active")
+    stamp: Stamp | None = Field(None, description=_REQUEST_STAMP)
 
 
 class NavCancelResponse(Message):

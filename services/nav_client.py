@@ -138,11 +138,11 @@ class NavClient:
             self._open.add(goal.goal_id)
         return response
 
-    async def cancel(self, goal_id: str | None) -> NavCancelResponse:
-        """Ask the navigator to cancel `goal_id` (None: whatever is active). Raises QueryTimeout / QueryError."""
-        return await self.bus.query(
-            keys.nav_cancel(self.robot), NavCancel(goal_id=goal_id), NavCancelResponse, timeout=self.goal_timeout
-        )
+    async def cancel(self, goal_id: str | None, stamp: float | None = None) -> NavCancelResponse:
+        """Ask the navigator to cancel `goal_id` (None: whatever is active), sent at sim time
+        `stamp` [s] if given. Raises QueryTimeout / QueryError."""
+        request = NavCancel(goal_id=goal_id, stamp=stamp)
+        return await self.bus.query(keys.nav_cancel(self.robot), request, NavCancelResponse, timeout=self.goal_timeout)
 
     async def wait_result(self, goal_id: str, timeout: float | None = None) -> NavStatus:
         """Wait for the final status of `goal_id` (wall `timeout` [s]); raises TimeoutError.

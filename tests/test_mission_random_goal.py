@@ -88,6 +88,18 @@ class TestGenerator:
         a, b = RandomGoalGenerator(GRID, seed=11), RandomGoalGenerator(GRID, seed=11)
         assert [a.goal(0.0, 0.0) for _ in range(20)] == [b.goal(0.0, 0.0) for _ in range(20)]
 
+    def test_each_requester_draws_from_its_own_stream(self) -> None:
+        """Two robots asking in either order get the same goals: a lock-step run does not depend
+        on which query reaches the service first. Different robots get different goals."""
+        a, b = RandomGoalGenerator(GRID, seed=11), RandomGoalGenerator(GRID, seed=11)
+        a_first = [(a.goal(0.0, 0.0, "robot1"), a.goal(1.0, 1.0, "robot2")) for _ in range(10)]
+        b_first = [tuple(reversed((b.goal(1.0, 1.0, "robot2"), b.goal(0.0, 0.0, "robot1")))) for _ in range(10)]
+        assert a_first == b_first
+        c = RandomGoalGenerator(GRID, seed=11)
+        assert [c.goal(0.0, 0.0, "robot1") for _ in range(5)] != [c.goal(0.0, 0.0, "robot2") for _ in range(5)]
+        other_seed = RandomGoalGenerator(GRID, seed=12)
+        assert other_seed.goal(0.0, 0.0, "robot1") != RandomGoalGenerator(GRID, seed=11).goal(0.0, 0.0, "robot1")
+
     def test_no_obstacles_map_allows_obstacle_spots(self) -> None:
         """Without obstacles their footprints are valid goal space."""
         assert not RandomGoalGenerator(GRID, seed=0).safe_map.is_safe(1.0, 1.0)

@@ -240,7 +240,8 @@ class Controller:
                 self.goal_id = goal.goal_id
                 self.goals_sent += 1
                 try:
-                    response = await self.nav.send_goal(goal)
+                    # Stamped with the clock this loop woke at (its ticks may run behind it).
+                    response = await self.nav.send_goal(goal.model_copy(update={"stamp": self.clock.now}))
                     self.inbox.append(GoalResponse(goal.goal_id, response.accepted, response.reason))
                 except QueryTimeout as exc:
                     log.warning("navigation goal unanswered: %s", exc)
@@ -250,7 +251,7 @@ class Controller:
                     self.inbox.append(GoalResponse(goal.goal_id, accepted=False, reason=f"{exc.code}: {exc.detail}"[:256]))
             case CancelGoal(goal_id=goal_id):
                 try:
-                    answer = await self.nav.cancel(goal_id)
+                    answer = await self.nav.cancel(goal_id, stamp=self.clock.now)
                     self.inbox.append(CancelResult(goal_id, answer.canceled, answer.reason))
                 except QueryError as exc:
                     log.warning("cancel of %s failed: %s", goal_id, exc)

@@ -23,8 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from bus_schema import keys, world
-from bus_schema.bus import Bus, Envelope, Inbox, Reliable
-from bus_schema.clock import Clock
+from bus_schema.bus import Bus, Envelope, Inbox, RateLimitedLog, Reliable
+from bus_schema.clock import MAX_CLOCK_STEP, Clock, grid_after
 from bus_schema.messages import (
     EStop,
     EStopState,
@@ -51,6 +51,7 @@ from services.nav.odom_buffer import OdomBuffer
 log = logging.getLogger("auro.nav_planner")
 
 CONTROL_PERIOD = 0.05  # [sim s], Nav2's 20 Hz controller
+REQUEST_WAIT = 0.5  # [wall s] a stamped request waits at most this long for this loop to tick up to its stamp
 SCAN_MAX_AGE = 1.0  # no scan for this long (5 Hz lidar: 5 missed) and the robot is blind: stop [sim s]
 POSE_MAX_AGE = 5.0  # a map pose older than this no longer fixes map -> odom (odometry bridges the gap) [sim s]
 
@@ -100,6 +101,13 @@ class PoseTracker:
         return None if odom_pose is None else compose(self.map_from_odom, odom_pose)
 
 
+def _ticked_up_to(through: float, stamp: float) -> bool:
+    """Has a loop whose newest tick ran at `through` [s] run every tick up to `stamp` [s]?"""
+    if through == -math.inf:
+        return False
+    return stamp <= through + 1e-9 or grid_after(through, CONTROL_PERIOD) > stamp + 1e-9
+
+
 class NavPlannerService:
     def __init__(self, bus: Bus, settings: NavSettings, clock: Clock) -> None:
         self.bus = bus
@@ -123,7 +131,10 @@ class NavPlannerService:
         self._estop = False
         self.estop_states: Reliable[EStopState] | None = None  # the simulator's, latched
         self.ticks = 0
-        self._requests: list[tuple[float, GoalSpec | str]] = []  # (clock at arrival [s], goal or id to cancel)
+        self._requests: list[tuple[float, GoalSpec | str]] = []  # (stamp it counts from [s], goal or id to cancel)
+        self._ticked_through = -math.inf  # the clock stamp of the newest tick [s]
+        self._tick_waiters: list[tuple[float, asyncio.Future[None]]] = []
+        self._refused = RateLimitedLog(log)
 
     # --- bus inputs -----------------------------------------------------------------------------
 
@@ -143,13 +154,44 @@ class NavPlannerService:
         while (env := self.estop_states.get_nowait()) is not None:
             self.on_estop(env)
 
-    # Goals and cancels are answered at once but take effect at the first tick after the stamp
-    # they arrived at: the controller that sends them ticks at the same stamps as this loop, so
-    # whether a request beats this loop's own tick at that stamp is a race. Deferring it to the
-    # next tick makes the outcome the same whichever wins (a repeatable lock step), at the cost
-    # of at most one control period.
+    # A goal or cancel carries the client's sim time when it sent it. The controller that sends
+    # them wakes at the same clock stamps as this loop, so whether a request beats this loop's own
+    # tick at that stamp is a race: the request first waits until this loop has ticked up to its
+    # stamp, is answered from that state, and takes effect at the next tick. So the answer and
+    # the tick are the same whichever wins (a repeatable lock step), at the cost of at most one
+    # control period. A request without a stamp counts from this loop's present time.
 
-    def on_goal(self, goal: NavGoal) -> NavGoalResponse:
+    async def _counted_from(self, stamp: float | None) -> float:
+        """The sim time [s] a request sent at `stamp` counts from, once every tick up to it has run."""
+        now = self.clock.now
+        if stamp is None:
+            return now
+        if stamp > now + MAX_CLOCK_STEP:
+            self._refused.warning("stamp", "request stamped %.6g s, far past the clock (%.3f s): counted from now",
+                                  stamp, now)  # fmt: skip
+            return now
+        if _ticked_up_to(self._ticked_through, stamp):
+            return stamp
+        fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        self._tick_waiters.append((stamp, fut))
+        try:
+            await asyncio.wait_for(fut, REQUEST_WAIT)
+        except TimeoutError:
+            log.warning("no tick up to the request's stamp %.3f s within %.1f s wall: answering from %.3f s",
+                        stamp, REQUEST_WAIT, self._ticked_through)  # fmt: skip
+        return stamp
+
+    def _ticked(self, now: float) -> None:
+        self._ticked_through = now
+        if self._tick_waiters:
+            ready = [w for w in self._tick_waiters if _ticked_up_to(now, w[0])]
+            self._tick_waiters = [w for w in self._tick_waiters if w not in ready]
+            for _, fut in ready:
+                if not fut.done():
+                    fut.set_result(None)
+
+    async def on_goal(self, goal: NavGoal) -> NavGoalResponse:
+        counted_from = await self._counted_from(goal.stamp)
         spec = GoalSpec(
             goal.goal_id, goal.x, goal.y, goal.yaw, goal.xy_tolerance, goal.yaw_tolerance, goal.time_limit,
             tuple((k.x, k.y, k.radius) for k in goal.keep_out),
@@ -158,7 +200,7 @@ class NavPlannerService:
         if reason is not None:
             log.warning("goal %s rejected: %s", goal.goal_id, reason)
             return NavGoalResponse(goal_id=goal.goal_id, accepted=False, reason=reason)
-        self._requests.append((self.clock.now, spec))
+        self._requests.append((counted_from, spec))
         yaw = "any" if goal.yaw is None else f"{goal.yaw:.2f}"
         log.info("goal %s accepted: (%.2f, %.2f) yaw %s, tolerance %.2f m %s", goal.goal_id, goal.x, goal.y, yaw,
                  goal.xy_tolerance, goal.behaviour)  # fmt: skip
@@ -171,14 +213,15 @@ class NavPlannerService:
             goal_id = request.goal_id if isinstance(request, GoalSpec) else None
         return goal_id
 
-    def on_cancel(self, cancel: NavCancel) -> NavCancelResponse:
+    async def on_cancel(self, cancel: NavCancel) -> NavCancelResponse:
+        counted_from = await self._counted_from(cancel.stamp)
         target = self._pending_goal()
         if target is None:
             return NavCancelResponse(goal_id=cancel.goal_id, canceled=False, reason="no active goal")
         if cancel.goal_id is not None and cancel.goal_id != target:
             reason = f"goal {cancel.goal_id} is not the active goal"
             return NavCancelResponse(goal_id=cancel.goal_id, canceled=False, reason=reason)
-        self._requests.append((self.clock.now, target))
+        self._requests.append((counted_from, target))
         return NavCancelResponse(goal_id=target, canceled=True)
 
     def _take_requests(self, now: float) -> None:
@@ -265,6 +308,7 @@ class NavPlannerService:
         res = self.nav.step(now, pose, stamp, self._estop, hold)
         self._publish(res)
         self.ticks += 1
+        self._ticked(now)
 
 
 async def run_nav_planner(bus: Bus, settings: NavSettings, stop: asyncio.Event) -> None:

@@ -22,7 +22,7 @@ async def serve(bus: Bus, generator: RandomGoalGenerator, stop: asyncio.Event) -
     """Answer RandomGoalRequest queries until `stop` is set."""
 
     def handle(request: RandomGoalRequest) -> RandomGoalReply:
-        x, y, yaw = generator.goal(request.x, request.y)
+        x, y, yaw = generator.goal(request.x, request.y, request.robot_id)
         log.debug("goal for %s at (%.2f, %.2f): (%.2f, %.2f, %.2f)", request.robot_id, request.x, request.y, x, y, yaw)
         return RandomGoalReply(x=x, y=y, yaw=yaw)
 

@@ -122,29 +122,43 @@ class SafeMap:
 
 
 class RandomGoalGenerator:
-    """Seeded generator of search goals on one map."""
+    """Seeded generator of search goals on one map.
+
+    Each requester (a robot id, or None) draws from its own stream, seeded by the generator's
+    seed and its name: robots that ask at the same sim time get the same goals whichever query
+    arrives first, so a seeded lock-step run repeats.
+    """
 
     def __init__(self, grid: world.OccupancyGrid, params: GoalParams | None = None, seed: int | None = None) -> None:
         self.params = params or GoalParams()
         self.safe_map = SafeMap(grid, self.params.clearance)
-        self.rng = random.Random(seed)
+        self.seed = seed if seed is not None else random.SystemRandom().randrange(2**63)
+        self._streams: dict[str | None, random.Random] = {}
         self.fallbacks = 0
 
-    def _sample(self, x: float, y: float, low: float, high: float) -> tuple[float, float, float]:
-        theta = self.rng.uniform(low, high)
-        r = self.rng.uniform(self.params.min_distance, self.params.max_distance)
+    def _stream(self, requester: str | None) -> random.Random:
+        rng = self._streams.get(requester)
+        if rng is None:
+            rng = self._streams[requester] = random.Random(f"{self.seed}/{requester or ''}")
+        return rng
+
+    def _sample(self, rng: random.Random, x: float, y: float, low: float, high: float) -> tuple[float, float, float]:
+        theta = rng.uniform(low, high)
+        r = rng.uniform(self.params.min_distance, self.params.max_distance)
         return x + r * math.cos(theta), y + r * math.sin(theta), normalise_angle(theta)
 
-    def goal(self, x: float, y: float) -> tuple[float, float, float]:
-        """A goal (x [m], y [m], yaw [rad]) from the robot at map position (x, y).
+    def goal(self, x: float, y: float, requester: str | None = None) -> tuple[float, float, float]:
+        """A goal (x [m], y [m], yaw [rad]) from the robot at map position (x, y), drawn from
+        `requester`'s stream.
 
         The yaw is the direction of travel, so the camera looks on into the open space.
         """
+        rng = self._stream(requester)
         low, high = direction_range(x, y)
         first: tuple[float, float, float] | None = None
         for stage_low, stage_high in ((low, high), (-math.pi, math.pi)):
             for _ in range(self.params.tries):
-                gx, gy, yaw = self._sample(x, y, stage_low, stage_high)
+                gx, gy, yaw = self._sample(rng, x, y, stage_low, stage_high)
                 if first is None:
                     first = (gx, gy, yaw)
                 if self.safe_map.is_safe(gx, gy):
