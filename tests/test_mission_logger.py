@@ -14,7 +14,7 @@ from conftest import ROOT, settle, stop_group
 from bus_schema import keys
 from bus_schema.bus import Bus
 from bus_schema.messages import ItemLog
-from services.logger.csvlog import HEADER, CsvLog, LogFormatError
+from services.logger.csvlog import DUPLICATE, HEADER, CsvLog, LogFormatError
 from services.logger.screen import Verdict, screen, totals
 
 
@@ -101,6 +101,14 @@ class TestCsvLog:
                 "total_value 20 < 25)"
             )
             assert log.skip_reason(item_log(1.1, red=2, blue=2)) is None
+
+    def test_a_repeat_of_the_last_row_is_a_duplicate(self, tmp_path: Path) -> None:
+        """The same stamp and totals as the last row again (the simulator's final publication) is no new row."""
+        with CsvLog(tmp_path / "log.csv") as log:
+            log.append(item_log(300.0, red=2))
+            assert log.skip_reason(item_log(300.0, red=2)) == DUPLICATE
+            assert log.skip_reason(item_log(300.0, red=3)) is None  # a changed state at that stamp is kept
+            assert log.skip_reason(item_log(300.1, red=2)) is None
 
 
 LAST = (1.0, totals(item_log(1.0, red=1)))
@@ -216,6 +224,25 @@ class TestLoggerProcess:
         found = rows(tmp_path / "log.csv")
         assert [(float(r["sim_time"]), int(r["red_count"])) for r in found] == [(m.stamp, m.red_count) for m in real]
         assert "dropped item log" in err
+
+    async def test_the_final_repeat_of_a_mission_is_one_row(self, bus: Bus, proc_env: dict[str, str], tmp_path: Path) -> None:
+        """A mission's end publishes the last item log once more at the same stamp: the file ends with
+        that state once, not twice (counters 3001 and 3002 both at 300.000 before)."""
+        proc = start_logger(tmp_path, proc_env)
+        try:
+            alive = bus.alive(keys.alive("logger"))
+            await alive.wait_for(lambda t: keys.alive("logger") in t, timeout=15)
+            await settle()
+            for msg in (item_log(299.8), item_log(299.9, blue=1), item_log(300.0, blue=1), item_log(300.0, blue=1)):
+                bus.publish(keys.ITEM_LOG, msg)
+            await wait_rows(tmp_path / "log.csv", 3)
+        finally:
+            code = stop_group(proc)
+        assert code == 0, proc.stderr.read().decode() if proc.stderr else ""
+        found = rows(tmp_path / "log.csv")
+        assert [(r["counter"], r["total_value"], r["sim_time"]) for r in found] == [
+            ("1", "0", "299.800"), ("2", "15", "299.900"), ("3", "15", "300.000"),
+        ]  # fmt: skip
 
     def test_refuses_a_file_as_out(self, tmp_path: Path) -> None:
         """--out naming a regular file is refused with a message."""

@@ -17,7 +17,7 @@ from bus_schema.messages import ItemLog, ItemLogHistory, ItemLogHistoryRequest
 from bus_schema.runtime import run, setup_logging
 from bus_schema.world import ITEM_RULE_PERIOD
 from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_from_args
-from services.logger.csvlog import CsvLog
+from services.logger.csvlog import DUPLICATE, CsvLog
 from services.logger.screen import HORIZON, Verdict, screen
 
 PROCESS = "logger"
@@ -56,7 +56,9 @@ async def record(bus: Bus, out: Path, stop: asyncio.Event) -> None:
 
         def refuse(msg: ItemLog, why: str) -> None:
             nonlocal replayed
-            if why != "logged":
+            if why == DUPLICATE:
+                log.debug("item log at sim %.6g s repeats the last row; not logged again", msg.stamp)
+            elif why != "logged":
                 refused.warning("implausible", "dropped item log at sim %.6g s: %s", msg.stamp, why)
             elif recovered is not None and msg.stamp <= recovered + 1e-3:
                 replayed += 1

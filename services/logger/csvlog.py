@@ -45,6 +45,7 @@ def format_row(counter: int, msg: ItemLog) -> str:
 
 
 _STAMP_EPS = 5e-4  # [s] rows keep the stamp to 1 ms
+DUPLICATE = "duplicate"  # skip_reason: the same stamp and totals as the last row
 
 
 def _row_key(msg: ItemLog) -> tuple[int, ...]:
@@ -133,7 +134,8 @@ class CsvLog:
 
     def skip_reason(self, msg: ItemLog) -> str | None:
         """Why `msg` must not become a row (None: append it). "logged" means the file already
-        holds it (a history replay after a restart); anything else is an implausible message."""
+        holds it (a history replay after a restart), DUPLICATE that it repeats the last row (stamp and
+        totals); anything else is an implausible message."""
         if msg.total_count != msg.red_count + msg.green_count + msg.blue_count:
             return f"total_count {msg.total_count} is not the sum of the colour counts"
         if msg.total_value != msg.red_value + msg.green_value + msg.blue_value:
@@ -142,9 +144,13 @@ class CsvLog:
             return None
         if msg.stamp < self.last_stamp - _STAMP_EPS:
             return "logged"
-        if self._replayed and abs(msg.stamp - self.last_stamp) <= _STAMP_EPS and _row_key(msg) == self._last_values:
-            self._replayed -= 1
-            return "logged"
+        if abs(msg.stamp - self.last_stamp) <= _STAMP_EPS and _row_key(msg) == self._last_values:
+            if self._replayed:
+                self._replayed -= 1
+                return "logged"
+            # The simulator publishes its final state once more when the mission ends, at the
+            # stamp of its last tick: the same row again, which the file already holds.
+            return DUPLICATE
         if self._last_values is not None:
             down = [f"{c} {a} < {b}" for c, a, b in zip(COLUMNS[1:9], _row_key(msg), self._last_values, strict=True) if a < b]
             if down:
