@@ -30,6 +30,8 @@ from deploy.runner import port_free
 
 log = logging.getLogger("auro.bench")
 
+# The strategy every bench command runs by default: `auro up`'s default (tests/test_first_hour.py checks they agree).
+DEFAULT_STRATEGY = "fleet"
 STOP_GRACE = 20.0  # [s] wall for `auro up` to stop its mission after SIGTERM
 
 
@@ -42,7 +44,7 @@ class MissionSpec:
     robots: int
     seed: int
     duration: float  # [sim s]
-    strategy: str = "seed"
+    strategy: str = DEFAULT_STRATEGY
     speed: str = "max"
     camera: str = "fast"
     extra: tuple[str, ...] = ()

@@ -99,7 +99,8 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument("--runs", type=a.count(1, 1000), default=None, help="runs per configuration (default 5, or one per --seeds)")
     p.add_argument("--seeds", type=a.seed_list, default=None, help=f"explicit seeds (default {DEFAULT_SEED_BASE}, 101, ...)")
     p.add_argument("--duration", type=a.positive_seconds, default=300.0, help="mission length [sim s] (default %(default)g)")
-    p.add_argument("--strategy", type=a.word_list, default=["seed"], help="strategies, e.g. seed,oracle (default seed)")
+    p.add_argument("--strategy", type=a.word_list, default=[launch.DEFAULT_STRATEGY],
+                   help=f"strategies, e.g. seed,fleet,oracle (default {launch.DEFAULT_STRATEGY}, as auro up)")
     p.add_argument("--jobs", type=a.count(1, 64), default=1, help="missions at once (default %(default)s)")
     p.add_argument("--speed", type=a.speed, default="max", help="target real-time factor, or max (default %(default)s)")
     p.add_argument("--camera", choices=a.CAMERAS, default="fast", help="camera mode (default %(default)s)")
@@ -216,7 +217,17 @@ def cmd_report(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int
     out = args.out.expanduser().resolve()
     runs, problems = results.load_runs(out / "runs")
     if not runs:
-        parser.error(f"OUT: no readable run folders under {out / 'runs'}")
+        where = out / "runs"
+        if not where.is_dir():
+            found = "is missing"
+        elif problems:
+            found = f"holds no readable run ({'; '.join(problems[:3])})"
+        else:
+            found = "is empty"
+        parser.error(
+            f"OUT: no readable run folders under {where}: it {found}. `auro bench report` rebuilds the table of a "
+            f"benchmark; run one first, e.g. `auro bench mission --runs 2 --duration 60 --out {args.out}`"
+        )
     rows = results.aggregate(runs)
     durations = {r.duration for r in runs}
     results.write_tables(rows, out, durations.pop() if len(durations) == 1 else None)

@@ -15,8 +15,19 @@ import matplotlib.pyplot as plt
 
 from deploy.bench.results import Row, Run, best_fit
 
-LINESTYLES = {"seed": "-", "fleet": "-.", "oracle": "--"}
-COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown")
+# A colour per strategy (the known ones fixed, so figures compare), a line style per fleet size.
+STRATEGY_COLOURS = {"seed": "tab:blue", "fleet": "tab:orange", "oracle": "tab:green"}
+COLOURS = ("tab:red", "tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan")
+LINESTYLES = ("-", "--", ":", "-.")
+
+
+def strategy_colours(strategies: Sequence[str]) -> dict[str, str]:
+    """A distinct colour for each strategy: the fixed one of a known strategy, else the next unused."""
+    colours: dict[str, str] = {}
+    spare = iter(COLOURS * (1 + len(strategies) // len(COLOURS)))
+    for name in sorted(set(strategies)):
+        colours[name] = STRATEGY_COLOURS.get(name) or next(spare)
+    return colours
 
 
 def _label(strategy: str, robots: int) -> str:
@@ -42,12 +53,13 @@ def score_vs_time(runs: Sequence[Run], rows: Sequence[Row], path: Path, title: s
     """Write the figure to `path` (PNG) and return it."""
     fig, ax = plt.subplots(figsize=(9, 5.5), dpi=120)
     configs = sorted({r.config for r in runs if r.completed}, key=lambda c: (c[1], c[0]))
-    colour_of = {robots: COLOURS[i % len(COLOURS)] for i, robots in enumerate(sorted({c[1] for c in configs}))}
+    colour_of = strategy_colours([c[0] for c in configs])
+    style_of = {robots: LINESTYLES[i % len(LINESTYLES)] for i, robots in enumerate(sorted({c[1] for c in configs}))}
     fits = {(r.strategy, r.robots): r for r in rows}
     t_max = 0.0
     for strategy, robots in configs:
-        colour = colour_of[robots]
-        style = LINESTYLES.get(strategy, ":")
+        colour = colour_of[strategy]
+        style = style_of[robots]
         members = [r for r in runs if r.config == (strategy, robots) and r.completed and r.times]
         for run in members:
             xs, ys = step_points(run.times, run.scores)

@@ -307,9 +307,12 @@ def write_csv(rows: Sequence[Row], path: Path) -> None:
         writer.writerows(csv_rows(rows))
 
 
-def _pm(mean: float, std: float, digits: int = 1) -> str:
+def _pm(mean: float, std: float, digits: int = 1, n: int = 2) -> str:
+    """`mean ± std`; only the mean for a single run (`n` 1), whose spread is unknown, not 0."""
     if math.isnan(mean):
         return "-"
+    if n < 2:
+        return f"{mean:.{digits}f}"
     return f"{mean:.{digits}f} ± {std:.{digits}f}"
 
 
@@ -327,13 +330,15 @@ def markdown(rows: Sequence[Row], duration: float | None = None) -> str:
         if r.strategy == ORACLE:
             frac = "100 %"
         lines.append(
-            f"| {r.strategy} | {r.robots} | {runs} | {_pm(r.score_mean, r.score_std)} | "
-            f"{_pm(r.items_mean['RED'], r.items_std['RED'])} | {_pm(r.items_mean['GREEN'], r.items_std['GREEN'])} | "
-            f"{_pm(r.items_mean['BLUE'], r.items_std['BLUE'])} | {_num(r.slope_per_min, 2) or '-'} | "
-            f"{_pm(r.rtf_mean, r.rtf_std, 2)} | {_num(r.wall_mean, 1) or '-'} | {frac} | {_referee_cell(r)} |"
+            f"| {r.strategy} | {r.robots} | {runs} | {_pm(r.score_mean, r.score_std, n=r.runs)} | "
+            f"{_pm(r.items_mean['RED'], r.items_std['RED'], n=r.runs)} | "
+            f"{_pm(r.items_mean['GREEN'], r.items_std['GREEN'], n=r.runs)} | "
+            f"{_pm(r.items_mean['BLUE'], r.items_std['BLUE'], n=r.runs)} | {_num(r.slope_per_min, 2) or '-'} | "
+            f"{_pm(r.rtf_mean, r.rtf_std, 2, n=r.runs)} | {_num(r.wall_mean, 1) or '-'} | {frac} | {_referee_cell(r)} |"
         )
     note = f"Mission length {duration:g} sim s. " if duration is not None else ""
-    note += "Values are mean ± sample standard deviation over the completed runs; items are counts delivered."
+    note += "Values are mean ± sample standard deviation over the completed runs (no spread for a single run);"
+    note += " items are counts delivered."
     note += " Violations / contacts: the referee's counts, summed over the runs (`auro referee` re-checks a run)."
     revisions = sorted({v for r in rows for v in r.revisions})
     if revisions:
