@@ -1,7 +1,8 @@
-"""What `auro up` watches on the bus (sim clock and item log) and how it shows it.
+"""What `auro up` watches on the bus (sim clock, item log, e-stop) and how it shows it.
 
-`MissionMonitor` subscribes to `clock` and `item_log` on the runner's bus; a `Display` renders
-its state: a rich progress bar on a terminal, one plain line every few seconds otherwise.
+`MissionMonitor` subscribes to `clock`, `item_log` and `sim/estop` (the e-stop state the simulator
+applied) on the runner's bus; a `Display` renders its state: a rich progress bar on a terminal,
+one plain line every few seconds otherwise, and at once when the score or the e-stop changes.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from rich.progress import BarColumn, Progress, TaskID, TextColumn, TimeElapsedCo
 
 from bus_schema import keys
 from bus_schema.bus import Bus, Envelope, Latest
-from bus_schema.messages import Clock, ItemLog
+from bus_schema.messages import Clock, EStopState, ItemLog
 
 COLOURS = ("RED", "GREEN", "BLUE")
 
@@ -27,6 +28,7 @@ class MissionMonitor:
         self.duration = duration  # [sim s]
         self._clock: Latest[Clock] | None = None
         self._log: Latest[ItemLog] | None = None
+        self._estop: Latest[EStopState] | None = None
         self.first_tick_wall: float | None = None  # time.monotonic() [s]
         self.last_tick_wall: float | None = None
 
@@ -34,6 +36,7 @@ class MissionMonitor:
         self._clock = bus.latest(keys.CLOCK, Clock)
         self._clock.on_update.append(self._on_clock)
         self._log = bus.latest(keys.ITEM_LOG, ItemLog)
+        self._estop = bus.latest(keys.SIM_ESTOP, EStopState)
 
     def _on_clock(self, env: Envelope[Clock]) -> None:
         if self.first_tick_wall is None:
@@ -48,6 +51,22 @@ class MissionMonitor:
     @property
     def item_log(self) -> ItemLog | None:
         return self._log.value if self._log is not None else None
+
+    @property
+    def estop(self) -> EStopState | None:
+        """The e-stop state the simulator last applied (None before it said)."""
+        return self._estop.value if self._estop is not None else None
+
+    @property
+    def estop_engaged(self) -> bool:
+        return self.estop is not None and self.estop.engaged
+
+    def estop_text(self) -> str:
+        """`E-STOP (by SOURCE since sim T s)` while the stop holds, else empty."""
+        state = self.estop
+        if state is None or not state.engaged:
+            return ""
+        return f"E-STOP (by {state.source or '?'} since sim {state.since:.1f} s)"
 
     @property
     def score(self) -> int:
@@ -72,7 +91,9 @@ class MissionMonitor:
         }
 
     def line(self) -> str:
-        return f"sim {self.sim_time:7.1f} / {self.duration:g} s  score {self.score:4d}  rtf {self.real_time_factor():5.2f}x"
+        line = f"sim {self.sim_time:7.1f} / {self.duration:g} s  score {self.score:4d}  rtf {self.real_time_factor():5.2f}x"
+        stop = self.estop_text()
+        return f"{line}  {stop}" if stop else line
 
 
 class Display(Protocol):
@@ -94,25 +115,27 @@ class RichDisplay:
             TextColumn("score [bold green]{task.fields[score]}"),
             TextColumn("rtf {task.fields[rtf]:.2f}x"),
             TimeElapsedColumn(),
+            TextColumn("[bold red]{task.fields[estop]}"),
             console=console,
             transient=False,
         )
-        self._task: TaskID = self._progress.add_task("mission", total=duration, score=0, rtf=0.0)
+        self._task: TaskID = self._progress.add_task("mission", total=duration, score=0, rtf=0.0, estop="")
 
     def start(self) -> None:
         self._progress.start()
 
     def refresh(self, monitor: MissionMonitor) -> None:
         self._progress.update(
-            self._task, completed=min(monitor.sim_time, monitor.duration), score=monitor.score, rtf=monitor.real_time_factor()
-        )
+            self._task, completed=min(monitor.sim_time, monitor.duration), score=monitor.score,
+            rtf=monitor.real_time_factor(), estop=monitor.estop_text(),
+        )  # fmt: skip
 
     def stop(self) -> None:
         self._progress.stop()
 
 
 class PlainDisplay:
-    """One line every `period` seconds of wall time, and whenever the score changes."""
+    """One line every `period` seconds of wall time, and whenever the score or the e-stop changes."""
 
     period = 5.0
 
@@ -120,6 +143,7 @@ class PlainDisplay:
         self._stream = stream
         self._last_line = 0.0
         self._last_score = 0
+        self._last_estop = False
 
     def start(self) -> None:
         pass
@@ -128,8 +152,9 @@ class PlainDisplay:
         now = time.monotonic()
         if monitor.first_tick_wall is None:
             return
-        if now - self._last_line >= self.period or monitor.score != self._last_score:
-            self._last_line, self._last_score = now, monitor.score
+        changed = monitor.score != self._last_score or monitor.estop_engaged != self._last_estop
+        if now - self._last_line >= self.period or changed:
+            self._last_line, self._last_score, self._last_estop = now, monitor.score, monitor.estop_engaged
             self._stream.write(monitor.line() + "\n")
             self._stream.flush()
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import asyncio
+import io
 import sys
 from pathlib import Path
 from typing import Any
@@ -10,8 +12,12 @@ import matplotlib.pyplot as plt
 import pytest
 from test_bench_results import write_run
 
+from bus_schema import keys
+from bus_schema.bus import Bus
+from bus_schema.messages import Clock, EStopState
 from deploy import cli
 from deploy.bench import launch, plot, results
+from deploy.progress import MissionMonitor, PlainDisplay
 
 
 def _defaults(argv: list[str]) -> Any:
@@ -75,6 +81,38 @@ class TestBenchReport:
         assert fits["best fit seed 1R"].get_linestyle() != fits["best fit seed 2R"].get_linestyle()
         plt.close(figures[0])
         assert len(set(plot.strategy_colours(["seed", "fleet", "oracle", "a", "b", "c"]).values())) == 6
+
+
+async def until(condition: Any, timeout: float = 10.0) -> None:
+    """Wait for `condition()` (state filled in by a subscription) within `timeout` [s] wall."""
+    deadline = asyncio.get_running_loop().time() + timeout
+    while not condition():
+        if asyncio.get_running_loop().time() > deadline:
+            raise TimeoutError("condition not met")
+        await asyncio.sleep(0.02)
+
+
+class TestEStopInTheProgressLine:
+    async def test_the_progress_line_shows_the_applied_stop(self, bus: Bus, bus2: Bus) -> None:
+        """`auro up`'s monitor reads sim/estop: the plain line names the stop while it holds, at once
+        when it changes (not only every 5 s), and drops it once released."""
+        monitor = MissionMonitor(duration=60.0)
+        monitor.attach(bus2)
+        out = io.StringIO()
+        display = PlainDisplay(out)
+        bus.publish(keys.CLOCK, Clock(stamp=1.0))
+        await until(lambda: monitor.sim_time == 1.0)
+        display.refresh(monitor)
+        assert "E-STOP" not in out.getvalue()
+        bus.publish(keys.SIM_ESTOP, EStopState(stamp=2.0, engaged=True, source="cli", since=2.0))
+        await until(lambda: monitor.estop_engaged)
+        display.refresh(monitor)
+        assert out.getvalue().splitlines()[-1].endswith("E-STOP (by cli since sim 2.0 s)")
+        bus.publish(keys.SIM_ESTOP, EStopState(stamp=3.0, engaged=False, source="cli", since=3.0))
+        await until(lambda: not monitor.estop_engaged)
+        display.refresh(monitor)
+        lines = out.getvalue().splitlines()
+        assert len(lines) == 3 and "E-STOP" not in lines[-1]
 
 
 if __name__ == "__main__":
