@@ -29,7 +29,8 @@ from bus_schema.bus import Bus
 from bus_schema.messages import Clock, EStop, EStopState
 from bus_schema.world import MAX_ROBOTS, occupancy_grid, robot_ids
 from bus_schema.zconfig import DEFAULT_PORT, env_namespace, mission_client
-from deploy import compose, introspect, procfile, referee
+from deploy import bag, bagger, compose, introspect, procfile, referee, replay
+from deploy import params as params_file
 from deploy.argtypes import count, positive_wall_seconds
 from deploy.argtypes import non_negative as _non_negative
 from deploy.argtypes import port as _port
@@ -43,7 +44,7 @@ from deploy.strategies import installed_strategies
 log = logging.getLogger("auro.cli")
 
 # What a previous run left in OUT; removed before a new run so results never mix.
-RUN_OUTPUTS = ("log.csv", "recording.rrd", "summary.json", "referee.json", "truth.jsonl")
+RUN_OUTPUTS = ("log.csv", "recording.rrd", "summary.json", "referee.json", "truth.jsonl", "bus.mcap")
 RUN_DIRS = ("logs",)
 CAMERAS = ("fast", "render")
 EXIT_ON_SIGNAL = {"interrupted": 128 + signal.SIGINT, "terminated": 128 + signal.SIGTERM}  # shell convention
@@ -113,12 +114,14 @@ def _register_up(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
         action="store_true",
         help="exact lock step: the simulator never runs ahead of the robots' loops (repeatable runs, about 40%% slower)",
     )
+    p.add_argument("--bag", action="store_true", help="record every sample on the bus to OUT/bus.mcap (auro bag, auro replay)")
     p.add_argument(
         "--compose",
         action="store_true",
         help="run each robot's controller, pose and nav planner in one process, and the light services in one "
         "(deploy/compose.py); default: one process per service",
     )
+    p.add_argument("--params", type=Path, metavar="FILE", help="parameters file (see `auro params`); default: built in")
     p.add_argument("--port", type=_port, default=DEFAULT_PORT, help="router port on 127.0.0.1 (default %(default)s)")
     p.add_argument("--procfile", type=Path, default=procfile.DEFAULT_PROCFILE, help="Procfile to run (default: deploy/Procfile)")
     p.add_argument(
@@ -238,8 +241,14 @@ def cmd_up(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     problem = writable_dir_problem(out)
     if problem:
         parser.error(f"--out: {problem}")
+    try:  # every process reads its section of OUT/params.yaml ($AURO_PARAMS)
+        params_path = params_file.write_effective(out, getattr(args, "params", None))
+    except params_file.ParamsError as exc:
+        parser.error(f"--params {exc}")
     try:
         specs = procfile.expand(entries, _params(args, out), robot_ids(args.robots))
+        if getattr(args, "bag", False):
+            specs.append(bagger.spec(out))
     except procfile.ProcfileError as exc:
         parser.error(f"--procfile: {exc}")
     runnable, missing = procfile.split_available(specs)
@@ -260,7 +269,8 @@ def cmd_up(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         log.warning("not available yet, running without %s: module %s cannot be found", spec.name, spec.module)
 
     monitor = MissionMonitor(args.duration)
-    config = RunnerConfig(port=args.port, out=out, namespace=env_namespace(), ready_timeout=args.ready_timeout)
+    config = RunnerConfig(port=args.port, out=out, namespace=env_namespace(), ready_timeout=args.ready_timeout,
+                          extra_env={params_file.PARAMS_ENV: str(params_path)})  # fmt: skip
     runner = Runner(runnable, config, on_bus=monitor.attach)
     log.info(
         "auro up: %d robot(s), %g sim s, seed %d, speed %s, camera %s, %d process(es) -> %s",
@@ -282,7 +292,7 @@ def cmd_up(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         ref = summary["referee"]
         worst = ref["worst_clearance_m"]
         print(f"referee: {ref['violations']} violations, {ref['contacts']} contacts, worst clearance {worst} m")
-    for name in ("log.csv", "recording.rrd", "summary.json"):
+    for name in ("log.csv", "recording.rrd", "summary.json", *(["bus.mcap"] if getattr(args, "bag", False) else [])):
         path = out / name
         print(f"{name:<14} {path}" + ("" if path.exists() else "  (not written)"))
     return EXIT_ON_SIGNAL.get(result.reason, result.exit_code)
@@ -424,6 +434,9 @@ COMMANDS: list[Callable[[argparse._SubParsersAction[argparse.ArgumentParser]], N
     referee.register,
     _register_fuzz,
     introspect.register,
+    params_file.register,
+    bag.register,
+    replay.register,
 ]
 
 
