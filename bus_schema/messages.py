@@ -437,3 +437,41 @@ class FleetState(Message):
     goal_x: Coord | None = Field(None, description="current navigation goal [m]")
     goal_y: Coord | None = None
     holding: Colour | None = None
+
+
+# --- parameters (bus_schema/params.py) ------------------------------------------------------
+
+ParamName = Annotated[str, Field(min_length=1, max_length=128, pattern=r"^[a-z_][a-z0-9_]*\.[a-z_][a-z0-9_]*$",
+                                 description="group.field, e.g. navigator.replan_period")]  # fmt: skip
+# bool before int: JSON true stays a bool (strict), so a float parameter refuses it.
+ParamValue = bool | int | Finite | Annotated[str, Field(max_length=256)]
+
+
+class ParamInfo(Message):
+    """One parameter of a process: its value, unit, inclusive range and whether it may change live."""
+
+    name: ParamName
+    value: ParamValue
+    unit: str = Field(max_length=32, description="e.g. m, s, rad/s; - when none")
+    minimum: Finite | None = None
+    maximum: Finite | None = None
+    live: bool = Field(description="may change while the process runs (param/set)")
+    description: str = Field("", max_length=512)
+
+
+class ParamGet(Message):
+    name: ParamName | None = Field(None, description="the parameter; None: all of the process's")
+
+
+class ParamSet(Message):
+    name: ParamName
+    value: ParamValue
+
+
+class ParamReply(Message):
+    """The parameters asked for (after a set: the new value), or why the request was refused."""
+
+    process: str = Field(max_length=128)
+    accepted: bool = True
+    reason: str = Field("", max_length=1024, description="why a get or set was refused")
+    params: list[ParamInfo] = Field(default_factory=list, max_length=1000)

@@ -69,6 +69,7 @@ class Entry:
 
 _SIM = ("simulator",)
 _ALL = ("all",)
+_PARAMS = ("controller", "nav_planner", "pose", "random_goal")  # the processes with a params section
 
 ENTRIES: tuple[Entry, ...] = (
     # --- world and sim ---------------------------------------------------------------------
@@ -123,6 +124,11 @@ ENTRIES: tuple[Entry, ...] = (
     Entry("{robot}/fleet/state", Kind.TOPIC, m.FleetState, "a robot's intent and claims", ("controller",),
           ("world_model", "controller"), Delivery.MUST_ARRIVE, tick_output=True),
     # --- presence ----------------------------------------------------------------------------
+    # --- parameters (bus_schema/params.py) -------------------------------------------------
+    Entry("{process}/param/get", Kind.QUERYABLE, m.ParamGet, "a process's parameters: value, unit, range, live",
+          _PARAMS, ("auro param",), reply=m.ParamReply),
+    Entry("{process}/param/set", Kind.QUERYABLE, m.ParamSet, "change one live parameter; others are refused",
+          _PARAMS, ("auro param",), reply=m.ParamReply),
     Entry("alive/{process}", Kind.TOKEN, None, "liveliness of each process", _ALL, ("auro up", "simulator")),
     Entry("alive/pace/{participant}", Kind.TOKEN, None, "a paced loop drives sim time", ("controller", "nav_planner",
           "pose", "world_model"), _SIM),

@@ -18,9 +18,10 @@ import argparse
 import asyncio
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
+from pydantic import BaseModel
 
 from bus_schema import keys, world
 from bus_schema.bus import Bus, Envelope, Inbox, RateLimitedLog, Reliable
@@ -41,12 +42,14 @@ from bus_schema.messages import (
     RobotPose,
     Twist,
 )
+from bus_schema.params import ParamsError, ParamServer, add_params_arg, load_section, serving
 from bus_schema.runtime import run, setup_logging
 from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_from_args
 from services.nav.costmap import Costmap
 from services.nav.geometry import Pose2, compose, inverse, wrap
 from services.nav.navigator import GoalSpec, Navigator, StatusEvent, StepResult
 from services.nav.odom_buffer import OdomBuffer
+from services.nav_planner import params as nav_params
 
 log = logging.getLogger("auro.nav_planner")
 
@@ -61,6 +64,7 @@ class NavSettings:
     robot: str
     robots: int
     with_obstacles: bool = True
+    params: ParamServer = field(default_factory=lambda: ParamServer(nav_params.SECTION, nav_params.Section()))
 
 
 class PoseTracker:
@@ -114,7 +118,10 @@ class NavPlannerService:
         self.settings = settings
         self.clock = clock
         grid = world.occupancy_grid(settings.with_obstacles)
-        self.nav = Navigator(Costmap(grid), Costmap(grid))
+        section = settings.params.current
+        costmap = nav_params.costmap_params(section)
+        self.nav = Navigator(Costmap(grid, costmap), Costmap(grid, costmap), nav_params.navigator_params(section))
+        settings.params.watch(self._retune)
         self.tracker = PoseTracker()
         # Odometry, poses, scans and the e-stop are used at the 20 Hz ticks and by goal requests
         # only: they wait in an inbox (no wake-up per sample) drained first, odometry before
@@ -135,6 +142,11 @@ class NavPlannerService:
         self._ticked_through = -math.inf  # the clock stamp of the newest tick [s]
         self._tick_waiters: list[tuple[float, asyncio.Future[None]]] = []
         self._refused = RateLimitedLog(log)
+
+    def _retune(self, section: BaseModel) -> None:
+        """A live parameter changed (param/set): the navigator and follower read it from their next tick."""
+        self.nav.params = nav_params.live_update(self.nav.params, section)
+        self.nav.follower.params = self.nav.params.controller
 
     # --- bus inputs -----------------------------------------------------------------------------
 
@@ -336,6 +348,7 @@ def parse_args(argv: list[str] | None) -> tuple[NavSettings, ZenohSettings]:
     parser.add_argument("--robot", required=True, help="robot id, robot1 .. robot3")
     parser.add_argument("--robots", type=int, default=1, help="fleet size (1..3)")
     parser.add_argument("--no-obstacles", action="store_true", help="plan on the map without the four obstacles")
+    add_params_arg(parser)
     add_zenoh_args(parser)
     args = parser.parse_args(argv)
     if not 1 <= args.robots <= world.MAX_ROBOTS:
@@ -347,10 +360,16 @@ def parse_args(argv: list[str] | None) -> tuple[NavSettings, ZenohSettings]:
         zsettings = settings_from_args(args)
     except ValueError as exc:
         parser.error(str(exc))
-    return NavSettings(args.robot, args.robots, not args.no_obstacles), zsettings
+    try:
+        section = load_section(args.params, nav_params.SECTION, nav_params.Section)
+    except ParamsError as exc:
+        parser.error(f"--params {exc}")
+    params = ParamServer(nav_params.SECTION, section)
+    return NavSettings(args.robot, args.robots, not args.no_obstacles, params), zsettings
 
 
 def main(argv: list[str] | None = None) -> int:
     settings, zsettings = parse_args(argv)
     setup_logging("nav_planner", settings.robot)
-    return run(zsettings, f"nav_planner-{settings.robot}", lambda bus, stop: run_nav_planner(bus, settings, stop))
+    process = f"nav_planner-{settings.robot}"
+    return run(zsettings, process, serving(settings.params, process, lambda bus, stop: run_nav_planner(bus, settings, stop)))

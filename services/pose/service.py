@@ -12,19 +12,22 @@ import argparse
 import asyncio
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
+from pydantic import BaseModel
 
 from bus_schema import keys, world
 from bus_schema.bus import Bus, Envelope
 from bus_schema.clock import Clock
 from bus_schema.messages import LaserScan, Odometry, RobotPose
+from bus_schema.params import ParamsError, ParamServer, add_params_arg, load_section, serving
 from bus_schema.runtime import run, setup_logging
 from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_from_args
 from services.nav.geometry import Pose2, wrap
 from services.nav.localiser import Localiser
 from services.nav.odom_buffer import OdomBuffer
+from services.pose import params as pose_params
 
 log = logging.getLogger("auro.pose")
 
@@ -38,6 +41,7 @@ class PoseSettings:
     initial_pose: Pose2  # map-frame start pose = map -> odom at sim start [m, m, rad]
     with_obstacles: bool = True
     localise: bool = True
+    params: ParamServer = field(default_factory=lambda: ParamServer(pose_params.SECTION, pose_params.Section()))
 
 
 class PoseService:
@@ -45,12 +49,18 @@ class PoseService:
         self.bus = bus
         self.clock = clock  # an input-driven pacing participant: acks each odometry it has turned into a pose
         self.settings = settings
-        self.localiser = Localiser(world.occupancy_grid(settings.with_obstacles), settings.initial_pose)
+        grid = world.occupancy_grid(settings.with_obstacles)
+        self.localiser = Localiser(grid, settings.initial_pose, pose_params.localiser_params(settings.params.current))
+        settings.params.watch(self._retune)
         self.odom = OdomBuffer()
         self.pending: LaserScan | None = None
         self._key = keys.pose(settings.robot)
         self._last_stats = 0.0
         self._rejected_logged = 0
+
+    def _retune(self, section: BaseModel) -> None:
+        """A live parameter changed (param/set): the localiser reads it at its next scan."""
+        self.localiser.params = pose_params.localiser_params(section)
 
     def on_odom(self, env: Envelope[Odometry]) -> None:
         msg = env.msg
@@ -127,6 +137,7 @@ def parse_args(argv: list[str] | None) -> tuple[PoseSettings, ZenohSettings]:
     parser.add_argument("--initial-pose", help="map-frame start pose x,y,yaw [m, m, rad]; default: the fleet's start pose")
     parser.add_argument("--no-obstacles", action="store_true", help="localise on the map without the four obstacles")
     parser.add_argument("--no-localise", action="store_true", help="odometry only (no scan matching)")
+    add_params_arg(parser)
     add_zenoh_args(parser)
     args = parser.parse_args(argv)
     if not 1 <= args.robots <= world.MAX_ROBOTS:
@@ -147,10 +158,15 @@ def parse_args(argv: list[str] | None) -> tuple[PoseSettings, ZenohSettings]:
         zsettings = settings_from_args(args)
     except ValueError as exc:
         parser.error(str(exc))
-    return PoseSettings(args.robot, args.robots, initial, not args.no_obstacles, not args.no_localise), zsettings
+    try:
+        params = ParamServer(pose_params.SECTION, load_section(args.params, pose_params.SECTION, pose_params.Section))
+    except ParamsError as exc:
+        parser.error(f"--params {exc}")
+    return PoseSettings(args.robot, args.robots, initial, not args.no_obstacles, not args.no_localise, params), zsettings
 
 
 def main(argv: list[str] | None = None) -> int:
     settings, zsettings = parse_args(argv)
     setup_logging("pose", settings.robot)
-    return run(zsettings, f"pose-{settings.robot}", lambda bus, stop: run_pose(bus, settings, stop))
+    process = f"pose-{settings.robot}"
+    return run(zsettings, process, serving(settings.params, process, lambda bus, stop: run_pose(bus, settings, stop)))
