@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import ROOT, stop_group
 from mcap.reader import make_reader
 
 from bus_schema import keys
@@ -19,7 +20,6 @@ from bus_schema.bus import Bus
 from bus_schema.messages import Clock, Odometry, PaceAck, RobotPose
 from deploy import bag, bagger
 from deploy.cli import main as auro
-from conftest import ROOT, stop_group
 
 
 def _clock(t: float) -> bytes:
@@ -123,12 +123,14 @@ def _start_bagger(out: Path, env: dict[str, str]) -> subprocess.Popen[bytes]:
 
 async def _bagged(path: Path, n: int, timeout: float = 10.0) -> bag.Bag:
     """Wait until the file at `path` holds at least `n` samples (the bagger flushes on its own)."""
+    def samples() -> bag.Bag | None:
+        return bag.read(path) if path.exists() and path.stat().st_size > 0 else None
+
     async with asyncio.timeout(timeout):
         while True:
-            if path.exists() and path.stat().st_size > 0:
-                got = bag.read(path)
-                if len(got.samples) >= n:
-                    return got
+            got = await asyncio.to_thread(samples)
+            if got is not None and len(got.samples) >= n:
+                return got
             await asyncio.sleep(0.1)
 
 
@@ -138,7 +140,7 @@ class TestBagger:
         alive = bus.alive(keys.alive(bagger.PROCESS))
         proc = _start_bagger(tmp_path, proc_env)
         try:
-            await alive.wait_for(lambda t: bool(t), 20)
+            await alive.wait_for(bool, 20)
             await asyncio.sleep(0.2)  # the bagger's subscription reaches the router with its token
             bus.put_raw(keys.CLOCK, _clock(1.0))
             bus.put_raw(keys.odom("robot1"), _odom(0.98))
@@ -148,7 +150,7 @@ class TestBagger:
             proc.wait(10)
             await alive.wait_for(lambda t: not t, 20)
             proc = _start_bagger(tmp_path, proc_env)
-            await alive.wait_for(lambda t: bool(t), 20)
+            await alive.wait_for(bool, 20)
             await asyncio.sleep(0.2)
             bus.put_raw(keys.CLOCK, _clock(2.0))
             await _bagged(tmp_path / "bus.mcap", 4)
