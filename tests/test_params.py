@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import subprocess
 import sys
@@ -70,7 +71,7 @@ class TestDefaults:
         assert "    inflation_radius: 0.55  # [m] 0..3: " in text  # not live
 
     def test_auro_params_prints_the_file(self, capsys: pytest.CaptureFixture[str]) -> None:
-        assert cli.main(["params"]) == 0
+        assert dp.cmd_params(argparse.Namespace(check=None), argparse.ArgumentParser()) == 0
         assert capsys.readouterr().out == dp.render(dp.defaults())
 
 
