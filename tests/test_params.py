@@ -61,7 +61,7 @@ class TestDefaults:
         for name, section in dp.defaults().items():
             for p in bp.infos(section):
                 assert p.unit and p.description, f"{name}.{p.name}"
-                if not isinstance(p.value, bool):
+                if not isinstance(p.value, (bool, str)):
                     assert p.minimum is not None and p.maximum is not None, f"{name}.{p.name}"
                     assert p.minimum <= p.value <= p.maximum, f"{name}.{p.name}"
 
