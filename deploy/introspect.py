@@ -1,5 +1,6 @@
-"""`auro topics`, `auro echo` and `auro call`: a running bus seen through its registry, as
-`ros2 topic list -v` / `hz` / `bw`, `ros2 topic echo` and `ros2 service call` show a ROS graph.
+"""`auro topics`, `auro echo`, `auro call` and `auro nodes`: a running bus seen through its
+registry, as `ros2 topic list -v` / `hz` / `bw`, `ros2 topic echo`, `ros2 service call` and
+`ros2 node list` show a ROS graph.
 
 Every message type comes from `bus_schema.registry`, the bus's one list of keys: samples are
 validated with their key's type, so a payload that does not fit shows as an error line, and a
@@ -11,6 +12,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import enum
 import json
 import os
 import signal
@@ -20,18 +22,22 @@ import types
 import typing
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, TextIO
 
+import annotated_types
 import zenoh
 from pydantic import BaseModel, ValidationError
+from pydantic.fields import FieldInfo
 
 from bus_schema import keys, registry
 from bus_schema.bus import Bus, QueryError, QueryTimeout
 from bus_schema.codec import DecodeError, decode
 from bus_schema.keys import DEFAULT_NAMESPACE
+from bus_schema.messages import Clock, PaceAck
 from bus_schema.zconfig import DEFAULT_PORT, ConfigError, ZenohSettings, env_namespace, mission_client
 from deploy.argtypes import count, port, positive_wall_seconds
-from deploy.runner import port_listening
+from deploy.runner import NODES_FILE, port_listening
 
 EXIT_FAILED = 1  # no router, no reply, an error reply, fewer messages than asked for
 EXIT_USAGE = 2  # a bad key, field or request: refused before anything is sent
@@ -504,12 +510,96 @@ def check_call(key: str, text: str, namespace: str) -> tuple[registry.Entry, Bas
     return entry, request
 
 
+# Values a reader recognises, where a field's name says what it holds (else the type's plainest value).
+EXAMPLE_HINTS: dict[str, Any] = {"robot_id": "robot1", "goal_id": "example-1", "colour": "BLUE", "value": 15, "diameter": 40}
+
+
+def _bounded(kind: type[int] | type[float], info: FieldInfo | None) -> int | float:
+    """0 of `kind`, moved inside the field's ge/gt/le/lt bounds."""
+    value: float = 0
+    for bound in info.metadata if info is not None else ():
+        if isinstance(bound, annotated_types.Ge):
+            value = max(value, float(bound.ge))  # type: ignore[arg-type]
+        elif isinstance(bound, annotated_types.Gt):
+            value = max(value, float(bound.gt) + (1 if kind is int else 0.5))  # type: ignore[arg-type]
+        elif isinstance(bound, annotated_types.Le):
+            value = min(value, float(bound.le))  # type: ignore[arg-type]
+        elif isinstance(bound, annotated_types.Lt):
+            value = min(value, float(bound.lt) - (1 if kind is int else 0.5))  # type: ignore[arg-type]
+    return int(value) if kind is int else float(value)
+
+
+def _example_of(annotation: Any, name: str, info: FieldInfo | None) -> Any:
+    """A JSON value for one field: a hint by name when it fits the type, else built from the type."""
+    origin, args = typing.get_origin(annotation), typing.get_args(annotation)
+    if origin is typing.Annotated:
+        inner = FieldInfo.merge_field_infos(*(a for a in args[1:] if isinstance(a, FieldInfo)), info or FieldInfo())
+        return _example_of(args[0], name, inner)
+    if origin in (typing.Union, types.UnionType):
+        return _example_of(next(a for a in args if a is not type(None)), name, info)
+    if origin is list:
+        return [_example_of(args[0], name, None)]
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return example_data(annotation)
+    if isinstance(annotation, type) and issubclass(annotation, enum.Enum):
+        hint = EXAMPLE_HINTS.get(name)
+        return hint if hint in {m.value for m in annotation} else next(iter(annotation)).value
+    hint = EXAMPLE_HINTS.get(name)
+    if annotation is bool:
+        return False
+    if annotation in (int, float):
+        return hint if isinstance(hint, int) else _bounded(annotation, info)
+    if annotation is str:
+        if isinstance(hint, str):
+            return hint
+        least = max([getattr(m, "min_length", 0) or 0 for m in (info.metadata if info else [])] + [0])
+        return "x" * least
+    return None
+
+
+def example_data(model: type[BaseModel]) -> dict[str, Any]:
+    """The required fields of `model` with example values (a list holds one example element)."""
+    return {name: _example_of(f.annotation, name, f) for name, f in model.model_fields.items() if f.is_required()}
+
+
+def example_request(key: str, namespace: str) -> str:
+    """A valid request for the queryable `key`, as JSON, built from the registry's request type
+    (only its required fields; `auro call` validates it as it would any request). Raises Refused."""
+    _check_key(key, namespace)
+    entry = registry.lookup(key)
+    if entry is None:
+        raise _unknown(key, namespace)
+    if entry.kind is not registry.Kind.QUERYABLE or entry.message is None:
+        served = ", ".join(e.key for e in registry.queryables())
+        raise Refused(f"KEY {key!r} is a {entry.kind.value}, not a queryable; the queryables: {served}")
+    text = json.dumps(example_data(entry.message))
+    try:
+        check_call(key, text, namespace)  # only an example that validates is printed
+    except Refused as exc:
+        raise Refused(f"no example can be built for {key} (a field's pattern or rule the builder cannot meet): "
+                      f"{exc}") from None  # fmt: skip
+    return text
+
+
 async def call(bus: Bus, key: str, entry: registry.Entry, request: BaseModel, timeout: float) -> BaseModel:
     assert entry.reply is not None
     return await bus.query(key, request, entry.reply, timeout)
 
 
 def cmd_call(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    if args.example:
+        try:
+            text = example_request(args.key, env_namespace())
+        except Refused as exc:
+            return _refuse("call", str(exc))
+        entry = registry.lookup(args.key)
+        assert entry is not None and entry.message is not None and entry.reply is not None
+        _write(f"{text}\n")
+        sys.stderr.write(
+            f"# {entry.message.__name__} -> {entry.reply.__name__}; its fields: {_fields(entry.message)}\n"
+            f"# send it: auro call {args.key} '{text}'\n"
+        )
+        return 0
     try:
         entry, request = check_call(args.key, args.request, env_namespace())
     except Refused as exc:
@@ -530,6 +620,143 @@ def cmd_call(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     except (zenoh.ZError, ConfigError) as exc:
         return _fail("call", str(exc))
     _write(reply.model_dump_json() + "\n")
+    return 0
+
+
+# --- auro nodes --------------------------------------------------------------------------------
+
+NODES_DURATION = 1.0  # [s] wall `auro nodes` listens for pace acks and the clock by default
+
+
+@dataclass
+class PaceState:
+    """A paced participant as `auro nodes` saw it: its token and its newest ack."""
+
+    input_driven: bool  # holds alive/pace_input/{name} (acks each input) rather than alive/pace/{name}
+    awaiting: float | None = None  # the newest ack's sim time [s]; None: no ack in the window
+    acks: int = 0  # acks in the window
+
+
+@dataclass
+class NodesSnapshot:
+    duration: float  # [s] wall listened
+    processes: set[str]  # names holding alive/{process}
+    pace: dict[str, PaceState]  # by participant name
+    clock: float | None  # the newest sim time seen [s]
+
+
+async def nodes_snapshot(bus: Bus, duration: float) -> NodesSnapshot:
+    """The live processes (alive/ tokens), the paced participants (alive/pace/ and alive/pace_input/
+    tokens) with their newest `pace/{name}` ack, and the sim clock, over `duration` [s] wall."""
+    processes, paced, inputs = bus.alive(keys.ALL_ALIVE), bus.alive(keys.ALL_PACE_ALIVE), bus.alive(keys.ALL_PACE_INPUT_ALIVE)
+    clock = bus.latest(keys.CLOCK, Clock)
+    acks: dict[str, PaceState] = {}
+
+    def on_ack(env: Any) -> None:
+        state = acks.setdefault(env.msg.participant, PaceState(False))
+        state.awaiting, state.acks = env.msg.awaiting, state.acks + 1
+
+    pace = bus.latest(keys.ALL_PACE, PaceAck)
+    pace.on_update.append(on_ack)
+    stop = asyncio.Event()
+    _stop_on_signals(stop)
+    with contextlib.suppress(TimeoutError):
+        await asyncio.wait_for(stop.wait(), duration)
+    states: dict[str, PaceState] = {}
+    for tokens, driven in ((paced.tokens, False), (inputs.tokens, True)):
+        for token in tokens:
+            name = token.rsplit("/", 1)[-1]
+            seen = acks.get(name)
+            states[name] = PaceState(driven, seen.awaiting, seen.acks) if seen is not None else PaceState(driven)
+    for name, state in acks.items():  # acks of a participant whose token is gone (it is stopping)
+        states.setdefault(name, state)
+    stamp = clock.value.stamp if clock.value is not None else None
+    return NodesSnapshot(duration, _process_names(processes.tokens), states, stamp)
+
+
+def load_nodes(path: Path) -> dict[str, Any] | None:
+    """The runner's OUT/nodes.json (None when missing or unreadable: restarts are then unknown)."""
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return data if isinstance(data, dict) and isinstance(data.get("processes"), list) else None
+
+
+def pace_text(state: PaceState | None, clock: float | None) -> str:
+    """A participant's pace state: what it waits for and whether the simulator waits for it."""
+    if state is None:
+        return "-"
+    kind = "input-driven" if state.input_driven else "paced loop"
+    if state.awaiting is None:
+        return f"{kind}: no ack in the window"
+    if clock is None:
+        return f"{kind}: awaits sim {state.awaiting:.3f} s, no clock seen"
+    if state.awaiting > clock:
+        return f"{kind}: awaits sim {state.awaiting:.3f} s (clock {clock:.3f}): waits for the clock"
+    return f"{kind}: awaits sim {state.awaiting:.3f} s (clock {clock:.3f}): working, the clock waits for it"
+
+
+def format_nodes(snap: NodesSnapshot, runner: dict[str, Any] | None, where: str) -> str:
+    """The table of `auro nodes`: one row per process the runner started or that holds a token."""
+    started = {p["name"]: p for p in runner["processes"]} if runner is not None else {}
+    names = sorted(set(started) | snap.processes | set(snap.pace), key=lambda n: (n not in started, n))
+    rows = [("PROCESS", "ALIVE", "PID", "RESTARTS", "PACE")]
+    for name in names:
+        proc = started.get(name)
+        if name in snap.processes:
+            alive = "yes"
+        elif proc is not None and proc.get("role") == "router":
+            alive = "running" if proc.get("running") else "DOWN"  # the router holds no token: it is the bus
+        elif proc is not None:
+            alive = "NO" + ("" if proc.get("running") else " (exited)")
+        else:
+            alive = "no token"
+        restarts = "-" if proc is None else str(proc.get("restarts", "?"))
+        if proc is not None and proc.get("exit_codes"):
+            restarts += f" (exit codes {','.join(str(c) for c in proc['exit_codes'])})"
+        pid = "-" if proc is None or proc.get("pid") is None else str(proc["pid"])
+        rows.append((name, alive, pid, restarts, pace_text(snap.pace.get(name), snap.clock)))
+    clock = "no clock" if snap.clock is None else f"sim {snap.clock:.3f} s"
+    lines = [f"processes of the mission on {where} over {snap.duration:g} s wall ({clock}); "
+             "ALIVE: holds its alive/ token; PACE: its newest pace/ ack against the clock"]  # fmt: skip
+    lines.extend(_table(rows))
+    if runner is None:
+        lines.append("restarts unknown: no readable nodes.json (pass --out, the mission's output folder)")
+    else:
+        state, updated = runner.get("state", "?"), runner.get("updated", "?")
+        lines.append(f"restarts and pids from the runner's nodes.json (run {state}, updated {updated}); "
+                     "RESTARTS -: not a process the runner started (a composed service: see its process); "
+                     "PACE -: not paced")  # fmt: skip
+    return "\n".join(lines)
+
+
+def cmd_nodes(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    nodes_file = args.out / NODES_FILE
+    runner = load_nodes(nodes_file)
+    if args.port is not None:
+        mission_port = args.port
+    elif runner is not None and isinstance(runner.get("port"), int):
+        mission_port = runner["port"]
+    else:
+        mission_port = DEFAULT_PORT
+    if not port_listening(mission_port):
+        hint = f" ({nodes_file} names it)" if args.port is None and runner is not None else ""
+        return _fail("nodes", f"no router listens on 127.0.0.1:{mission_port}{hint}; is `auro up` running?")
+    if runner is not None and runner.get("port") != mission_port:
+        sys.stderr.write(f"auro nodes: {nodes_file} is of a mission on port {runner.get('port')}, not {mission_port}: "
+                         "restarts not shown\n")  # fmt: skip
+        runner = None
+
+    async def run() -> NodesSnapshot:
+        async with Bus.open(_settings(mission_port)) as bus:
+            return await nodes_snapshot(bus, args.duration)
+
+    try:
+        snap = asyncio.run(run())
+    except (zenoh.ZError, ConfigError) as exc:
+        return _fail("nodes", str(exc))
+    _write(format_nodes(snap, runner, f"127.0.0.1:{mission_port}") + "\n")
     return 0
 
 
@@ -574,6 +801,16 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     _add_port(p)
     p.set_defaults(func=cmd_topics, subparser=p)
 
+    p = sub.add_parser("nodes", help="list the live processes, their pace state and their restarts")
+    p.add_argument("--out", type=Path, default=Path("out"),
+                   help=f"the mission's output folder; its {NODES_FILE} gives restarts, pids, port (default %(default)s)")
+    p.add_argument("--port", type=port, default=None,
+                   help=f"router port on 127.0.0.1 (default: the one in OUT/{NODES_FILE}, else {DEFAULT_PORT}); "
+                   "namespace from AURO_NAMESPACE")  # fmt: skip
+    p.add_argument("--duration", type=positive_wall_seconds, default=NODES_DURATION,
+                   help="wall seconds to listen for pace acks (default %(default)s)")  # fmt: skip
+    p.set_defaults(func=cmd_nodes, subparser=p)
+
     p = sub.add_parser("echo", help="print the typed messages of a key (relative, e.g. robot1/pose; patterns allowed)")
     p.add_argument("key", metavar="KEY", help="relative key or pattern, e.g. robot1/pose or */nav/status")
     how_many = p.add_mutually_exclusive_group()
@@ -590,5 +827,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("request", metavar="JSON", nargs="?", default="{}", help="the request as JSON (default {})")
     p.add_argument("--timeout", type=positive_wall_seconds, default=CALL_TIMEOUT,
                    help="wall seconds to wait for the reply (default %(default)s)")  # fmt: skip
+    p.add_argument("--example", action="store_true",
+                   help="print a valid request for KEY (built from its registry type) and exit; sends nothing")  # fmt: skip
     _add_port(p)
     p.set_defaults(func=cmd_call, subparser=p)

@@ -7,6 +7,11 @@ simulator is never restarted: its exit ends the mission (exit 0 means the missio
 end). Every child runs in its own process group and is stopped with SIGTERM, a grace period,
 then SIGKILL; on Linux each child also gets SIGTERM should the runner itself die, so nothing is
 left behind even when the runner is killed outright.
+
+The runner keeps OUT/nodes.json current (rewritten atomically at every start, exit and restart
+of a child, and at the end): the router's port and namespace, and per process its role, pid,
+whether it runs, its starts, restarts and exit codes. `auro nodes` reads it for the restarts,
+which no process on the bus can know about itself.
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import ctypes
+import json
 import logging
 import os
 import signal
@@ -37,6 +43,7 @@ Role = Literal["router", "service", "simulator"]
 
 SIMULATOR = "simulator"
 ROUTER = "router"
+NODES_FILE = "nodes.json"  # in OUT: the runner's view of its processes (see the module doc)
 
 
 class RunnerError(Exception):
@@ -181,6 +188,7 @@ class Runner:
         self._supervisors: list[asyncio.Task[None]] = []
         self._preexec = _die_with_parent_hook()
         self._env = self._child_env()
+        self._state = "starting"  # of the run, in nodes.json: starting, running, stopping, stopped
 
     @property
     def children(self) -> list[Child]:
@@ -188,6 +196,39 @@ class Runner:
 
     def restarts(self) -> dict[str, int]:
         return {c.name: c.restarts for c in self.children}
+
+    def nodes(self) -> dict[str, Any]:
+        """What OUT/nodes.json holds: the run and, per process, its role, pid and history."""
+        return {
+            "port": self.config.port,
+            "namespace": self.config.namespace,
+            "runner_pid": os.getpid(),
+            "state": self._state,
+            "updated": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            "processes": [
+                {
+                    "name": c.name,
+                    "role": c.role,
+                    "pid": c.proc.pid if c.proc is not None else None,
+                    "running": c.running,
+                    "starts": c.starts,
+                    "restarts": c.restarts,
+                    "exit_codes": c.exit_codes[-10:],  # the last ten
+                }
+                for c in self.children
+            ],
+        }
+
+    def write_nodes(self) -> None:
+        """Rewrite OUT/nodes.json atomically (a reader never sees half a file)."""
+        path = self.config.out / NODES_FILE
+        tmp = path.with_name(f".{NODES_FILE}.{os.getpid()}.tmp")
+        try:
+            self.config.out.mkdir(parents=True, exist_ok=True)
+            tmp.write_text(json.dumps(self.nodes(), indent=2) + "\n", encoding="utf-8")
+            tmp.replace(path)
+        except OSError as exc:  # a full disk must not stop the mission
+            log.warning("could not write %s: %s", path, exc)
 
     def request_stop(self, reason: str = "interrupted", detail: str = "stop requested") -> None:
         """Ask the run to stop everything and end (safe from signal handlers on the loop)."""
@@ -228,6 +269,7 @@ class Runner:
         child.pids.append(child.proc.pid)
         child.started_at = time.monotonic()
         log.debug("started %s (pid %d)", child.name, child.proc.pid)
+        self.write_nodes()
 
     @staticmethod
     def _kill_group(child: Child, sig: signal.Signals) -> None:
@@ -252,6 +294,7 @@ class Runner:
             child.exit_codes.append(code)
             # Whatever the leader left in its group (a stray grandchild) goes with it.
             self._kill_group(child, signal.SIGKILL)
+            self.write_nodes()
             if self._stopping:
                 return
             if child.role == "simulator":
@@ -268,6 +311,7 @@ class Runner:
             await self._spawn(child)
             child.restarts += 1
             child.restart_times.append((exited_at, child.started_at))
+            self.write_nodes()
             assert child.proc is not None
             log.info("restarted %s (pid %d) %.3f s after it exited", child.name, child.proc.pid, child.started_at - exited_at)
 
@@ -295,6 +339,7 @@ class Runner:
 
     async def _stop_all(self) -> None:
         self._stopping = True
+        self._state = "stopping"
         for task in self._supervisors:
             task.cancel()
         await asyncio.gather(*self._supervisors, return_exceptions=True)
@@ -370,6 +415,8 @@ class Runner:
             await self._stop_all()
             result.ended = time.monotonic()
             result.restarts = self.restarts()
+            self._state = "stopped"
+            self.write_nodes()
         return result
 
     async def _run(self, result: RunResult) -> None:
@@ -393,6 +440,8 @@ class Runner:
             await self._spawn(self.simulator)
             self._start_supervising(self.simulator)
             result.sim_started = self.simulator.started_at
+            self._state = "running"
+            self.write_nodes()
             log.info("all services up; simulator started")
             exited = asyncio.ensure_future(self._sim_exited.wait())
             finished = await self._until(exited, None)
@@ -415,4 +464,5 @@ class Runner:
                 log.error("%s", result.detail)
             # Stop services while the router still carries their goodbyes.
             self._stopping = True
+            self._state = "stopping"
             await self._stop_children([self.simulator, *self.services])

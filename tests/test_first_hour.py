@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import io
+import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -12,10 +13,10 @@ import matplotlib.pyplot as plt
 import pytest
 from test_bench_results import write_run
 
-from bus_schema import keys
+from bus_schema import keys, registry
 from bus_schema.bus import Bus
 from bus_schema.messages import Clock, EStopState
-from deploy import cli
+from deploy import cli, introspect
 from deploy.bench import launch, plot, results
 from deploy.progress import MissionMonitor, PlainDisplay
 
@@ -81,6 +82,26 @@ class TestBenchReport:
         assert fits["best fit seed 1R"].get_linestyle() != fits["best fit seed 2R"].get_linestyle()
         plt.close(figures[0])
         assert len(set(plot.strategy_colours(["seed", "fleet", "oracle", "a", "b", "c"]).values())) == 6
+
+
+class TestCallExamples:
+    def test_every_queryable_has_an_example_that_validates(self) -> None:
+        """`auro call --example KEY` builds a request each queryable's type accepts (what `auro call` checks)."""
+        served = {e.key for e in registry.queryables()}
+        services = {"sim/item_log_history", "svc/item_assessment", "svc/random_goal", "{robot}/nav/goal", "{robot}/nav/cancel"}
+        assert services <= served
+        for entry in (e for e in registry.queryables() if e.key in services):
+            key = entry.instance(robot="robot1") if entry.per_robot else entry.key
+            text = introspect.example_request(key, "auro")
+            _, request = introspect.check_call(key, text, "auro")
+            assert json.loads(text) == json.loads(request.model_dump_json(include=set(json.loads(text))))
+
+    def test_the_example_is_printed_and_a_topic_is_refused(self, capsys: pytest.CaptureFixture[str]) -> None:
+        assert cli.main(["call", "--example", "svc/random_goal"]) == 0
+        out, err = capsys.readouterr()
+        assert json.loads(out) == {"x": 0.0, "y": 0.0} and "auro call svc/random_goal" in err
+        assert cli.main(["call", "--example", "robot1/pose"]) == 2
+        assert "'robot1/pose' is a topic, not a queryable" in capsys.readouterr().err
 
 
 async def until(condition: Any, timeout: float = 10.0) -> None:
