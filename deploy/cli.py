@@ -10,6 +10,7 @@ import argparse
 import asyncio
 import json
 import logging
+import os
 import re
 import shutil
 import signal
@@ -36,7 +37,7 @@ from deploy.argtypes import non_negative as _non_negative
 from deploy.argtypes import port as _port
 from deploy.argtypes import positive_seconds as _positive_seconds
 from deploy.argtypes import speed as _speed
-from deploy.progress import MissionMonitor, PlainDisplay, RichDisplay, show
+from deploy.progress import MissionMonitor, PlainDisplay, RichDisplay, show, watch_commands
 from deploy.provenance import git_state
 from deploy.runner import SIMULATOR, Runner, RunnerConfig, RunResult, port_free, port_listening
 from deploy.strategies import installed_strategies
@@ -215,7 +216,7 @@ def build_summary(
         "restarts": result.restarts,
         "exit_reason": result.reason,
         "exit_detail": result.detail,
-        "exit_code": result.exit_code,
+        "exit_code": EXIT_ON_SIGNAL.get(result.reason, result.exit_code),  # auro up's own exit status (130 on ^C)
         "simulator_exit_code": result.sim_returncode,
         "missing_processes": missing,
         "port": args.port,
@@ -276,6 +277,8 @@ def cmd_up(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         "auro up: %d robot(s), %g sim s, seed %d, speed %s, camera %s, %d process(es) -> %s",
         args.robots, args.duration, args.seed, args.speed, args.camera, len(runnable) + 1, out,
     )  # fmt: skip
+    for line in watch_commands(args.port, config.namespace, str(out)):
+        log.info("%s", line)
     result = asyncio.run(_run_mission(runner, monitor, console))
 
     summary = build_summary(args, result, monitor, [s.name for s in missing], out)
@@ -285,6 +288,9 @@ def cmd_up(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     items = ", ".join(f"{c} {v['count']} ({v['value']})" for c, v in summary["items"].items())
     print(f"{result.reason}: {result.detail}")
     print(f"score {summary['score']}  [{items}]  sim {summary['sim_seconds']:g} s in {summary['wall_seconds']:g} s wall")
+    # summary.json's real_time_factor counts the simulator's start-up; the progress line's does not.
+    print(f"real-time factor {summary['real_time_factor']:g} from the simulator's start "
+          f"({summary['ticking_real_time_factor']:g} from its first clock tick, as the progress line)")
     restarted = {k: v for k, v in result.restarts.items() if v}
     if restarted:
         print("restarts: " + ", ".join(f"{k} {v}" for k, v in restarted.items()))
@@ -371,7 +377,8 @@ async def publish_estop(
 
 def cmd_estop(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     if not port_listening(args.port):
-        print(f"auro estop: no router listens on 127.0.0.1:{args.port}; is `auro up` running?", file=sys.stderr)
+        how = "" if args.port != DEFAULT_PORT else " (the default; a mission on another port needs --port, as `auro up` prints)"
+        print(f"auro estop: no router listens on 127.0.0.1:{args.port}{how}; is `auro up` running?", file=sys.stderr)
         return 1
     engaged = args.state == "on"
     try:
@@ -381,7 +388,7 @@ def cmd_estop(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         return 1
     word = "engaged" if state.engaged else "released"
     held = f" (in that state since sim {state.since:.3f} s)" if state.since < state.stamp else ""
-    print(f"emergency stop {word}: the simulator applied it at sim {state.stamp:.3f} s{held}")
+    print(f"emergency stop {word} on 127.0.0.1:{args.port}: the simulator applied it at sim {state.stamp:.3f} s{held}")
     return 0
 
 
@@ -454,7 +461,15 @@ def main(argv: list[str] | None = None) -> int:
     func: Command = args.func
     # Each subcommand refuses bad values with its own usage line.
     subparser: argparse.ArgumentParser = args.subparser
-    return func(args, subparser)
+    try:
+        return func(args, subparser)
+    except BrokenPipeError:
+        # The reader of stdout went away (`auro bench report DIR | head`): stop quietly, as other
+        # unix tools do, and point stdout at /dev/null so the interpreter's last flush cannot fail.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+        return 0
 
 
 if __name__ == "__main__":

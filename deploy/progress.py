@@ -96,6 +96,21 @@ class MissionMonitor:
         return f"{line}  {stop}" if stop else line
 
 
+def watch_commands(port: int, namespace: str, out: str) -> list[str]:
+    """Ready-to-paste commands for the mission on 127.0.0.1:`port`, printed by `auro up` at start:
+    the zenoh CLI's client config is fixed to 7447, so `--connect` names the real port."""
+    zenoh = f".venv/bin/zenoh --config deploy/zenoh/client.json5 --connect tcp/127.0.0.1:{port}"
+    flags = "" if port == 7447 else f" --port {port}"
+    env = "" if namespace == "auro" else f"AURO_NAMESPACE={namespace} "
+    return [
+        f"watch:  {zenoh} subscribe -k '{namespace}/**' --decoder text --line '{{key}}: {{value}}' "
+        f"| grep -v '^{namespace}/pace/'",
+        f"nodes:  {env}.venv/bin/auro nodes --out {out}",
+        f"e-stop: {env}.venv/bin/auro estop on{flags}   (release: {env}.venv/bin/auro estop off{flags})",
+        f"view:   .venv/bin/rerun {out}/recording.rrd   (after the end; --web-viewer FILE serves it to a browser)",
+    ]
+
+
 class Display(Protocol):
     def start(self) -> None: ...
     def refresh(self, monitor: MissionMonitor) -> None: ...

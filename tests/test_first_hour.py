@@ -2,15 +2,19 @@
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import io
 import json
+import signal
+import subprocess
 import sys
 from pathlib import Path
 from typing import Any
 
 import matplotlib.pyplot as plt
 import pytest
+from conftest import ROOT, free_port
 from test_bench_results import write_run
 
 from bus_schema import keys, registry
@@ -18,7 +22,8 @@ from bus_schema.bus import Bus
 from bus_schema.messages import Clock, EStopState
 from deploy import cli, introspect
 from deploy.bench import launch, plot, results
-from deploy.progress import MissionMonitor, PlainDisplay
+from deploy.progress import MissionMonitor, PlainDisplay, watch_commands
+from deploy.runner import RunResult
 
 
 def _defaults(argv: list[str]) -> Any:
@@ -102,6 +107,48 @@ class TestCallExamples:
         assert json.loads(out) == {"x": 0.0, "y": 0.0} and "auro call svc/random_goal" in err
         assert cli.main(["call", "--example", "robot1/pose"]) == 2
         assert "'robot1/pose' is a topic, not a queryable" in capsys.readouterr().err
+
+
+class TestPorts:
+    def test_the_printed_commands_name_the_missions_port(self) -> None:
+        """`auro up --port P` prints watch, e-stop and view commands for P (the zenoh config file is fixed to 7447)."""
+        lines = watch_commands(7601, "auro", "out/x")
+        watch = next(line for line in lines if line.startswith("watch:"))
+        assert "--connect tcp/127.0.0.1:7601" in watch and "--line '{key}: {value}'" in watch
+        assert "grep -v '^auro/pace/'" in watch
+        assert any("auro estop on --port 7601" in line for line in lines)
+        assert any("rerun out/x/recording.rrd" in line for line in lines)
+        assert not any("--port" in line for line in watch_commands(7447, "auro", "out") if line.startswith("e-stop"))
+
+    def test_estop_without_a_router_names_the_port_and_the_flag(self, capsys: pytest.CaptureFixture[str]) -> None:
+        port = free_port()
+        assert cli.main(["estop", "on", "--port", str(port)]) == 1
+        assert f"no router listens on 127.0.0.1:{port}" in capsys.readouterr().err
+
+
+class TestSummary:
+    def test_an_interrupted_run_records_the_exit_status_it_returns(self, tmp_path: Path) -> None:
+        """summary.json's exit_code is auro up's exit status: 130 after ^C (it said 1)."""
+        args = argparse.Namespace(robots=1, seed=0, duration=10.0, speed="max", strategy="fleet", camera="fast",
+                                  no_obstacles=False, odom_noise=None, lockstep=False, port=7447)  # fmt: skip
+        result = RunResult(1, "interrupted", "stop requested", {}, 0.0, 1.0)
+        summary = cli.build_summary(args, result, MissionMonitor(10.0), [], tmp_path)
+        assert summary["exit_code"] == 128 + signal.SIGINT == cli.EXIT_ON_SIGNAL["interrupted"]
+        completed = RunResult(0, "completed", "done", {}, 0.0, 1.0)
+        assert cli.build_summary(args, completed, MissionMonitor(10.0), [], tmp_path)["exit_code"] == 0
+
+
+class TestBrokenPipe:
+    def test_a_closed_stdout_ends_any_command_quietly(self, tmp_path: Path) -> None:
+        """A reader that goes away (`| head`) ends the command with exit 0 and no BrokenPipeError traceback."""
+        command = [sys.executable, "-m", "deploy.cli", "map", str(tmp_path / "map")]
+        proc = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        assert proc.stdout is not None and proc.stderr is not None
+        proc.stdout.close()  # before the command has written anything: its first write fails
+        err = proc.stderr.read().decode()
+        assert proc.wait(timeout=60) == 0, err
+        assert "Traceback" not in err and "BrokenPipeError" not in err
+        assert (tmp_path / "map" / "map.yaml").is_file()
 
 
 async def until(condition: Any, timeout: float = 10.0) -> None:
