@@ -388,7 +388,7 @@ def cmd_estop(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         return 1
     word = "engaged" if state.engaged else "released"
     held = f" (in that state since sim {state.since:.3f} s)" if state.since < state.stamp else ""
-    print(f"emergency stop {word} on 127.0.0.1:{args.port}: the simulator applied it at sim {state.stamp:.3f} s{held}")
+    print(f"emergency stop {word}: the simulator applied it at sim {state.stamp:.3f} s{held} (router 127.0.0.1:{args.port})")
     return 0
 
 
