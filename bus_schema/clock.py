@@ -63,8 +63,9 @@ class Clock:
         self.started = asyncio.Event()
         self._waiters: list[tuple[float, int, asyncio.Future[None]]] = []
         self._seq = itertools.count()
-        self._sub = bus.latest(keys.CLOCK, ClockMsg)
-        self._sub.on_update.append(self._on_clock)
+        if not input_driven:  # an input-driven participant only acks: it never waits for the clock
+            self._sub = bus.latest(keys.CLOCK, ClockMsg)
+            self._sub.on_update.append(self._on_clock)
         self._pace_key = keys.pace(participant) if participant else None
         if participant:
             if input_driven:  # first: the simulator must not take it for a control loop

@@ -68,6 +68,15 @@ def pose(robot: str) -> str:
     return f"{_chunk(robot, 'robot')}/pose"
 
 
+POSE_10HZ_PERIOD = 0.1  # [sim s] `pose_10hz` carries the pose at every multiple of this
+
+
+def pose_10hz(robot: str) -> str:
+    """The same map-frame poses as `pose`, only those stamped at multiples of POSE_10HZ_PERIOD:
+    for readers that need no more (other robots' controllers, the recorder)."""
+    return f"{_chunk(robot, 'robot')}/pose_10hz"
+
+
 def state(robot: str) -> str:
     return f"{_chunk(robot, 'robot')}/state"
 
@@ -121,6 +130,7 @@ ALL_PACE = "pace/*"
 ALL_PACE_ALIVE = "alive/pace/*"
 ALL_PACE_INPUT_ALIVE = "alive/pace_input/*"
 ALL_POSES = "*/pose"
+ALL_POSES_10HZ = "*/pose_10hz"
 ALL_STATES = "*/state"
 ALL_SCANS = "*/scan"
 ALL_ITEMS = "*/items"
@@ -183,11 +193,13 @@ def _validate() -> None:
         CLOCK, ITEM_HOLDERS, ITEM_LOG, ESTOP, SIM_ESTOP, SIM_TRUTH, SIM_MISSION, SIM_ITEM_LOG_HISTORY, SVC_ITEM_ASSESSMENT,
         SVC_RANDOM_GOAL, pace("controller-robot1"), alive("nav_planner-robot1"),
         alive_pace("nav_planner-robot1"), alive_pace_input("pose-robot1"), ALL, ALL_ALIVE, ALL_PACE, ALL_PACE_ALIVE,
-        ALL_PACE_INPUT_ALIVE, ALL_POSES,
+        ALL_PACE_INPUT_ALIVE, ALL_POSES, ALL_POSES_10HZ,
         ALL_STATES, ALL_SCANS, ALL_ITEMS, ALL_CAMERAS, ALL_PLANS, ALL_NAV_STATUS,
         WORLD_ITEMS, WORLD_COVERAGE, ALL_FLEET_STATES,
     ]  # fmt: skip
-    per_robot = (cmd_vel, odom, scan, items, camera, pose, state, nav_goal, nav_cancel, nav_feedback, nav_status, nav_plan)
+    per_robot = (
+        cmd_vel, odom, scan, items, camera, pose, pose_10hz, state, nav_goal, nav_cancel, nav_feedback, nav_status, nav_plan,
+    )  # fmt: skip
     examples.extend(fn("robot1") for fn in (*per_robot, fleet_state))
     for key in examples:
         zenoh.KeyExpr(absolute(key))

@@ -171,7 +171,7 @@ class FleetStrategy(Strategy):
         "coverage": (keys.WORLD_COVERAGE, WorldCoverage),
         "fleet": (keys.ALL_FLEET_STATES, FleetState),
         "holders": (keys.ITEM_HOLDERS, ItemHolders),
-        "poses": (keys.ALL_POSES, RobotPose),
+        "poses": (keys.ALL_POSES_10HZ, RobotPose),  # the others', for occlusions at the 10 Hz frames
         "plans": (keys.ALL_PLANS, NavPlan),
     }
 

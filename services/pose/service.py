@@ -19,7 +19,7 @@ from pydantic import BaseModel
 
 from bus_schema import keys, world
 from bus_schema.bus import Bus, Envelope
-from bus_schema.clock import Clock
+from bus_schema.clock import Clock, grid_after
 from bus_schema.messages import LaserScan, Odometry, RobotPose
 from bus_schema.params import ParamsError, ParamServer, add_params_arg, load_section, serving
 from bus_schema.runtime import run, setup_logging
@@ -55,6 +55,8 @@ class PoseService:
         self.odom = OdomBuffer()
         self.pending: LaserScan | None = None
         self._key = keys.pose(settings.robot)
+        self._key_10hz = keys.pose_10hz(settings.robot)
+        self._next_10hz = 0.0  # [sim s] the next stamp whose pose also goes out on `pose_10hz`
         self._last_stats = 0.0
         self._rejected_logged = 0
 
@@ -75,7 +77,11 @@ class PoseService:
             if self.clock is not None:
                 self.clock.handled(msg.stamp)
             return
-        self.bus.publish(self._key, RobotPose(stamp=msg.stamp, x=x, y=y, yaw=wrap(yaw), localised=self.localiser.localised))
+        pose = RobotPose(stamp=msg.stamp, x=x, y=y, yaw=wrap(yaw), localised=self.localiser.localised)
+        self.bus.publish(self._key, pose)
+        if msg.stamp >= self._next_10hz - 1e-9:
+            self.bus.publish(self._key_10hz, pose)
+            self._next_10hz = grid_after(msg.stamp, keys.POSE_10HZ_PERIOD)
         if self.clock is not None:
             self.clock.handled(msg.stamp)
         if msg.stamp - self._last_stats >= STATS_PERIOD:
