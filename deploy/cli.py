@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import dataclasses
 import json
 import logging
 import os
@@ -41,6 +42,7 @@ from deploy.progress import MissionMonitor, PlainDisplay, RichDisplay, show, wat
 from deploy.provenance import git_state
 from deploy.runner import SIMULATOR, Runner, RunnerConfig, RunResult, port_free, port_listening
 from deploy.strategies import installed_strategies
+from services.recorder import view as live_view
 
 log = logging.getLogger("auro.cli")
 
@@ -117,6 +119,9 @@ def _register_up(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     )
     p.add_argument("--bag", action="store_true", help="record every sample on the bus to OUT/bus.mcap (auro bag, auro replay)")
     p.add_argument(
+        "--view", action="store_true", help="serve rerun's web viewer on 127.0.0.1, streaming the mission live (prints its URL)"
+    )
+    p.add_argument(
         "--compose",
         action="store_true",
         help="run each robot's controller, pose and nav planner in one process, and the light services in one "
@@ -150,6 +155,20 @@ def _params(args: argparse.Namespace, out: Path) -> dict[str, str]:
         "obstacles_flag": "--no-obstacles" if args.no_obstacles else "",
         "sim_extra": sim_extra,
     }
+
+
+def _with_live_view(specs: list[procfile.ProcSpec]) -> str:
+    """Give the recorder free loopback ports for its gRPC server and web viewer; the URL to open."""
+    grpc_port = web_port = live_view.free_port()
+    while web_port == grpc_port:
+        web_port = live_view.free_port()
+    recorders = [i for i, spec in enumerate(specs) if spec.name == "recorder"]
+    if not recorders:
+        raise procfile.ProcfileError("--view needs a 'recorder' entry (it serves the live view)")
+    flags = ("--grpc-port", str(grpc_port), "--web-port", str(web_port))
+    for i in recorders:
+        specs[i] = dataclasses.replace(specs[i], argv=(*specs[i].argv, *flags))
+    return live_view.viewer_url(web_port, grpc_port)
 
 
 def _setup_cli_logging(console: Console | None, logfile: Path) -> None:
@@ -250,6 +269,7 @@ def cmd_up(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         specs = procfile.expand(entries, _params(args, out), robot_ids(args.robots))
         if getattr(args, "bag", False):
             specs.append(bagger.spec(out))
+        view_url = _with_live_view(specs) if getattr(args, "view", False) else None
     except procfile.ProcfileError as exc:
         parser.error(f"--procfile: {exc}")
     runnable, missing = procfile.split_available(specs)
@@ -279,6 +299,8 @@ def cmd_up(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     )  # fmt: skip
     for line in watch_commands(args.port, config.namespace, str(out)):
         log.info("%s", line)
+    if view_url is not None:
+        print(f"live view: open {view_url}", flush=True)
     result = asyncio.run(_run_mission(runner, monitor, console))
 
     summary = build_summary(args, result, monitor, [s.name for s in missing], out)

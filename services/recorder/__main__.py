@@ -1,4 +1,6 @@
-"""`python -m services.recorder --out DIR [--robots N]`: the rerun recording DIR/recording.rrd."""
+"""`python -m services.recorder --out DIR [--robots N] [--grpc-port P [--web-port W]]`: the rerun
+recording DIR/recording.rrd; with --grpc-port also served live on 127.0.0.1:P, and with --web-port
+the web viewer's page on 127.0.0.1:W (what `auro up --view` passes)."""
 
 from __future__ import annotations
 
@@ -36,12 +38,28 @@ async def record(bus: Bus, settings: RecorderSettings, stop: asyncio.Event) -> N
         log.info("closed %s (%s)", recorder.path, ", ".join(f"{k}: {v}" for k, v in sorted(recorder.logged.items())))
 
 
+def _port(text: str) -> int:
+    try:
+        port = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
+    if not 1 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"port must be 1..65535, got {port}")
+    return port
+
+
 def parse_args(argv: list[str] | None) -> tuple[RecorderSettings, ZenohSettings]:
     parser = argparse.ArgumentParser(prog="python -m services.recorder", description=__doc__)
     parser.add_argument("--out", type=Path, required=True, help="output directory for recording.rrd")
     parser.add_argument("--robots", type=int, default=1, help="fleet size (1..3)")
+    parser.add_argument("--grpc-port", type=_port, help="also serve the recording live on 127.0.0.1:PORT (rerun gRPC)")
+    parser.add_argument("--web-port", type=_port, help="serve rerun's web viewer on 127.0.0.1:PORT (needs --grpc-port)")
     add_zenoh_args(parser)
     args = parser.parse_args(argv)
+    if args.web_port is not None and args.grpc_port is None:
+        parser.error(f"--web-port {args.web_port} needs --grpc-port: the web viewer streams from the recorder's server")
+    if args.web_port is not None and args.web_port == args.grpc_port:
+        parser.error(f"--web-port {args.web_port} and --grpc-port {args.grpc_port} must differ")
     if args.out.exists() and not args.out.is_dir():
         parser.error(f"--out {args.out} exists and is not a directory")
     if not 1 <= args.robots <= world.MAX_ROBOTS:
@@ -50,7 +68,7 @@ def parse_args(argv: list[str] | None) -> tuple[RecorderSettings, ZenohSettings]
         zsettings = settings_from_args(args)
     except ValueError as exc:
         parser.error(str(exc))
-    return RecorderSettings(out=args.out, robots=args.robots), zsettings
+    return RecorderSettings(out=args.out, robots=args.robots, grpc_port=args.grpc_port, web_port=args.web_port), zsettings
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -11,6 +11,10 @@ killed recorder leaves a readable file without footer. A restarted recorder move
 aside as `recording.part-K.rrd` and starts anew under the same recording id; on a clean stop
 (SIGTERM) it closes its file and merges the parts back into `recording.rrd` with
 `rerun rrd merge`, which also writes the footer `rerun rrd verify` checks.
+
+Live view (`grpc_port`, `web_port`): the same stream also goes to a rerun gRPC server on
+127.0.0.1:grpc_port (it buffers the mission for viewers that connect late), and a child rerun CLI
+serves the web viewer's page on 127.0.0.1:web_port; the file is written as without them.
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import rerun as rr
+import rerun.blueprint as rrb
 from pydantic import BaseModel
 
 from bus_schema import keys, world
@@ -44,6 +49,7 @@ from bus_schema.messages import (
     RobotPose,
     SimTruth,
 )
+from services.recorder import view
 from services.recorder.scene import BODY_HALF_SIZE, Throttle, Trail, body_centre, robot_of, scan_points, yaw_quaternion
 
 log = logging.getLogger("auro.recorder")
@@ -75,6 +81,8 @@ class RecorderSettings:
     trail_period: float = 1.0
     trail_points: int = 300
     flush_tick: float = 0.5  # wall [s] between rerun batcher flushes
+    grpc_port: int | None = None  # serve the stream on 127.0.0.1:grpc_port too (live view)
+    web_port: int | None = None  # and the web viewer's page on 127.0.0.1:web_port (needs grpc_port)
 
 
 def _rgba(rgb: tuple[int, int, int], alpha: int = 255) -> tuple[int, int, int, int]:
@@ -84,6 +92,19 @@ def _rgba(rgb: tuple[int, int, int], alpha: int = 255) -> tuple[int, int, int, i
 def rerun_command(*args: str) -> list[str]:
     """The rerun CLI of this interpreter's environment."""
     return [sys.executable, "-m", "rerun", *args]
+
+
+def live_blueprint() -> rrb.Blueprint:
+    """The live view's layout: the arena from above and behind home, the score, the FSM transitions."""
+    (x0, x1), (y0, y1) = world.INTERIOR_X, world.INTERIOR_Y
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    arena = rrb.Spatial3DView(
+        name="arena",
+        origin="/world",
+        eye_controls=rrb.EyeControls3D(position=(cx - 4.0, cy, 8.5), look_target=(cx + 0.3, cy, 0.0), eye_up=(0.0, 0.0, 1.0)),
+    )
+    side = rrb.Vertical(rrb.TimeSeriesView(name="score", origin="/score"), rrb.TextLogView(name="FSM", origin="/robots"))
+    return rrb.Blueprint(rrb.Horizontal(arena, side, column_shares=[3, 1]), collapse_panels=True)
 
 
 class Recorder:
@@ -108,6 +129,7 @@ class Recorder:
         self._truth_trails: dict[str, Trail] = {}
         self._last_score: int | None = None
         self._last_plan: dict[str, str] = {}
+        self.viewer: subprocess.Popen[bytes] | None = None
         self.rec = self._open()
 
     # --- file handling -------------------------------------------------------------------------
@@ -134,7 +156,22 @@ class Recorder:
             recording_id=recording_id,
             batcher_config=rr.ChunkBatcherConfig(flush_tick=timedelta(seconds=self.settings.flush_tick)),
         )
-        rec.save(self.path)
+        if self.settings.grpc_port is None:
+            rec.save(self.path)
+            return rec
+        server = rr.GrpcServerSink(
+            bind_ip=view.LOOPBACK, port=self.settings.grpc_port, server_memory_limit=view.SERVER_MEMORY_LIMIT
+        )
+        rec.set_sinks(rr.FileSink(self.path), server, default_blueprint=live_blueprint())
+        log.info("serving the recording on %s", view.grpc_uri(self.settings.grpc_port))
+        if self.settings.web_port is not None:
+            # The viewer's page only; the page streams from our server. The child stays in our process
+            # group, so the runner's signal to the group (a stop or a kill) reaches it too.
+            self.viewer = subprocess.Popen(
+                rerun_command(*view.web_viewer_args(self.settings.web_port, self.settings.grpc_port)),
+                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            )  # fmt: skip
+            log.info("live view: %s", view.viewer_url(self.settings.web_port, self.settings.grpc_port))
         return rec
 
     def close(self) -> None:
@@ -142,6 +179,13 @@ class Recorder:
         with contextlib.suppress(Exception):
             self.rec.flush(timeout_sec=5.0)
         self.rec.disconnect()
+        if self.viewer is not None:
+            self.viewer.terminate()
+            try:
+                self.viewer.wait(timeout=5.0)
+            except subprocess.TimeoutExpired:
+                self.viewer.kill()
+                self.viewer.wait()
         if self.parts:
             self._merge()
 
