@@ -43,6 +43,8 @@ class PoseHistory:
         if not self.stamps or stamp < self.stamps[0] - slack or stamp > self.stamps[-1] + slack:
             return None
         i = bisect.bisect_left(self.stamps, stamp)
+        if i < len(self.stamps) and self.stamps[i] == stamp:
+            return self.poses[i]  # the sample itself (interpolating from a neighbour may round it off)
         if i <= 0:
             return self.poses[0]
         if i >= len(self.stamps):

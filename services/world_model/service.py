@@ -154,8 +154,10 @@ async def run_world_model(bus: Bus, settings: WorldModelSettings, stop: asyncio.
     # Every input is used at the 10 Hz ticks only: it waits in one inbox (no wake-up per sample)
     # that each tick drains first.
     inbox = Inbox()
-    for r in service.robots:  # poses drain first, so a frame finds the pose at its stamp
-        bus.latest(keys.pose(r), RobotPose, inbox=inbox).on_update.append(lambda env, r=r: service.on_pose(r, env))  # type: ignore[misc]
+    # Poses drain first, so a frame finds the pose at its stamp; camera frames come at multiples of
+    # 0.1 s, so the 10 Hz poses are all it needs.
+    for r in service.robots:
+        bus.latest(keys.pose_10hz(r), RobotPose, inbox=inbox).on_update.append(lambda env, r=r: service.on_pose(r, env))  # type: ignore[misc]
     detections = {r: bus.reliable(keys.items(r), ItemList, maxsize=64, inbox=inbox) for r in service.robots}
     holders = bus.reliable(keys.ITEM_HOLDERS, ItemHolders, maxsize=256, inbox=inbox)
     fleet = bus.reliable(keys.ALL_FLEET_STATES, FleetState, maxsize=256, inbox=inbox)
