@@ -31,7 +31,7 @@ from bus_schema.bus import Bus
 from bus_schema.messages import Clock, EStop, EStopState
 from bus_schema.world import MAX_ROBOTS, occupancy_grid, robot_ids
 from bus_schema.zconfig import DEFAULT_PORT, env_namespace, mission_client
-from deploy import bag, bagger, compose, introspect, procfile, referee, replay
+from deploy import bag, bagger, compose, hosts, introspect, procfile, referee, replay
 from deploy import params as params_file
 from deploy.argtypes import count, positive_wall_seconds
 from deploy.argtypes import non_negative as _non_negative
@@ -129,6 +129,10 @@ def _register_up(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     )
     p.add_argument("--params", type=Path, metavar="FILE", help="parameters file (see `auro params`); default: built in")
     p.add_argument("--port", type=_port, default=DEFAULT_PORT, help="router port on 127.0.0.1 (default %(default)s)")
+    p.add_argument("--secure", action="store_true", help="TLS, a user and password per process, access control (deploy/hosts.py)")
+    p.add_argument("--host", type=_word, help="run only this host's share: sim, robot1, ... (deploy/hosts.py)")
+    p.add_argument("--connect", metavar="ENDPOINT", help="with --host: the sim router's endpoint, e.g. tls/10.0.0.5:7447")
+    p.add_argument("--secure-dir", type=Path, metavar="DIR", help="with --secure: credentials to use (a sim host's OUT/secure)")
     p.add_argument("--procfile", type=Path, default=procfile.DEFAULT_PROCFILE, help="Procfile to run (default: deploy/Procfile)")
     p.add_argument(
         "--ready-timeout",
@@ -251,7 +255,7 @@ def cmd_up(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     strategies = installed_strategies()
     if strategies and args.strategy not in strategies:
         parser.error(f"--strategy must be one of {', '.join(strategies)}, got {args.strategy!r}")
-    if not port_free(args.port):
+    if getattr(args, "host", None) != hosts.SIM_HOST and not port_free(args.port):  # a sim host's router is on --connect
         parser.error(f"--port {args.port}: 127.0.0.1:{args.port} is already in use (another `auro up` or router?)")
     try:
         entries = procfile.load(args.procfile)
@@ -280,6 +284,18 @@ def cmd_up(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     if not any(s.name == SIMULATOR for s in runnable):
         parser.error(f"--procfile: {args.procfile} has no {SIMULATOR!r} entry")
 
+    launch = None
+    if any(getattr(args, flag, None) for flag in ("secure", "host", "connect", "secure_dir")):
+        if getattr(args, "compose", False):
+            parser.error("--compose: not with --secure or --host (every process keeps its own identity)")
+        try:
+            launch = hosts.plan(runnable, entries, robot_ids(args.robots), host=args.host, secure=args.secure,
+                                connect=args.connect, port=args.port, out=out, namespace=env_namespace(),
+                                secure_dir=args.secure_dir)  # fmt: skip
+        except (hosts.HostError, OSError) as exc:
+            parser.error(str(exc))
+        if launch is not None:
+            runnable = launch.specs
     if getattr(args, "compose", False):
         runnable = compose.groups(runnable, robot_ids(args.robots))
 
@@ -292,6 +308,12 @@ def cmd_up(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     monitor = MissionMonitor(args.duration)
     config = RunnerConfig(port=args.port, out=out, namespace=env_namespace(), ready_timeout=args.ready_timeout,
                           extra_env={params_file.PARAMS_ENV: str(params_path)})  # fmt: skip
+    if launch is not None:  # a secure or multi-host launch (deploy/hosts.py)
+        config = dataclasses.replace(
+            config, port=launch.port, simulator=launch.simulator, router_argv=launch.router_argv, router_host=launch.router_host,
+            child_env=launch.child_env, bus_settings=launch.bus_settings, wait_for=launch.wait_for,
+            extra_env={**config.extra_env, **launch.extra_env},
+        )  # fmt: skip
     runner = Runner(runnable, config, on_bus=monitor.attach)
     log.info(
         "auro up: %d robot(s), %g sim s, seed %d, speed %s, camera %s, %d process(es) -> %s",

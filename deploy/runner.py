@@ -50,22 +50,22 @@ class RunnerError(Exception):
     """The run cannot start (port taken, no simulator, ...); the message says why."""
 
 
-def port_free(port: int) -> bool:
-    """Whether a TCP listener could bind 127.0.0.1:`port` right now."""
+def port_free(port: int, host: str = "127.0.0.1") -> bool:
+    """Whether a TCP listener could bind `host`:`port` (default 127.0.0.1) right now."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         # As the router's listener does: TIME_WAIT leftovers of a previous run do not count.
         s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
-            s.bind(("127.0.0.1", port))
+            s.bind((host, port))
         except OSError:
             return False
     return True
 
 
-def port_listening(port: int) -> bool:
+def port_listening(port: int, host: str = "127.0.0.1") -> bool:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.settimeout(0.5)
-        return s.connect_ex(("127.0.0.1", port)) == 0
+        return s.connect_ex((host, port)) == 0
 
 
 def _die_with_parent_hook() -> Callable[[], None] | None:
@@ -107,6 +107,13 @@ class RunnerConfig:
     settle: float = 30.0  # [s] wall after the mission for services still restarting to come up
     router_argv: tuple[str, ...] | None = None  # default: this interpreter's deploy.router
     extra_env: Mapping[str, str] = field(default_factory=dict)
+    # Multi-host and secure launches (deploy/hosts.py): the router's address, each process's
+    # own zenoh env (identity, endpoint), the runner's own session, and processes of other
+    # hosts whose liveliness tokens the simulator also waits for.
+    router_host: str = "127.0.0.1"
+    child_env: Mapping[str, Mapping[str, str]] = field(default_factory=dict)
+    bus_settings: ZenohSettings | None = None
+    wait_for: tuple[str, ...] = ()
 
     @property
     def logs(self) -> Path:
@@ -261,7 +268,7 @@ class Runner:
                 stdin=asyncio.subprocess.DEVNULL,
                 stdout=logfile,
                 stderr=asyncio.subprocess.STDOUT,
-                env=self._env,
+                env=self._env | dict(self.config.child_env.get(child.name, {})),
                 start_new_session=True,
                 preexec_fn=self._preexec,
             )
@@ -362,21 +369,22 @@ class Runner:
         return False
 
     async def _start_router(self) -> None:
-        if not port_free(self.config.port):
-            raise RunnerError(f"port {self.config.port} on 127.0.0.1 is in use; stop what holds it or pass --port")
+        host = self.config.router_host
+        if not port_free(self.config.port, host):
+            raise RunnerError(f"port {self.config.port} on {host} is in use; stop what holds it or pass --port")
         await self._spawn(self.router)
         deadline = time.monotonic() + self.config.router_timeout
-        while not await asyncio.to_thread(port_listening, self.config.port):
+        while not await asyncio.to_thread(port_listening, self.config.port, host):
             if not self.router.running:
                 raise RunnerError(f"the router exited at start; see {self.config.logs / 'router.log'}")
             if time.monotonic() > deadline:
                 raise RunnerError(f"the router did not listen on port {self.config.port} within {self.config.router_timeout:g} s")
             await asyncio.sleep(0.05)
         self._start_supervising(self.router)
-        log.info("router up on tcp/127.0.0.1:%d", self.config.port)
+        log.info("router up on %s:%d", host, self.config.port)
 
     async def _wait_ready(self, alive: Alive) -> tuple[bool, str]:
-        expected = {keys.alive(c.name) for c in self.services}
+        expected = {keys.alive(name) for name in (*(c.name for c in self.services), *self.config.wait_for)}
         task = asyncio.ensure_future(alive.wait_for(lambda tokens: expected <= tokens))
         if await self._until(task, self.config.ready_timeout):
             with contextlib.suppress(TimeoutError):
@@ -421,7 +429,9 @@ class Runner:
 
     async def _run(self, result: RunResult) -> None:
         await self._start_router()
-        settings = ZenohSettings(connect=(f"tcp/127.0.0.1:{self.config.port}",), namespace=self.config.namespace)
+        settings = self.config.bus_settings or ZenohSettings(
+            connect=(f"tcp/127.0.0.1:{self.config.port}",), namespace=self.config.namespace
+        )
         async with Bus.open(settings) as bus:
             alive = bus.alive(keys.ALL_ALIVE)
             if self._on_bus is not None:

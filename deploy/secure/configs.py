@@ -80,6 +80,11 @@ def robot_router(robot: str) -> str:
     return f"router-{robot}"
 
 
+def host_viewer(robot: str) -> str:
+    """The read-only identity that watches a robot host's router (its `auro up --host` runner)."""
+    return f"{VIEWER}-{robot}"
+
+
 @dataclass(frozen=True)
 class Topology:
     """Which router runs where, who connects to it, and the files both sides need.
@@ -93,6 +98,8 @@ class Topology:
         absolute for processes started elsewhere).
     mtls: clients and robot routers present certificates too; access control then binds
         each username to the certificate of the same name.
+    host_viewers: each robot router also admits a read-only `viewer-{robot}` (the identity of
+        that host's `auro up --host` runner), with the same allow-list as the viewers.
     """
 
     robots: tuple[str, ...]
@@ -105,6 +112,7 @@ class Topology:
     mtls: bool = True
     sim_services: tuple[str, ...] = field(default_factory=lambda: procfile_services()[0])
     robot_services: tuple[str, ...] = field(default_factory=lambda: procfile_services()[1])
+    host_viewers: bool = False
 
     def __post_init__(self) -> None:
         if not self.robots:
@@ -121,7 +129,7 @@ class Topology:
             raise TopologyError(f"the sim host runs no {SIMULATOR!r}: {self.sim_services}")
         if not all("{robot}" in name for name in self.robot_services):
             raise TopologyError(f"robot service names must hold {{robot}}: {self.robot_services}")
-        clash = set(self.viewers) & set(self.service_identities)
+        clash = set(self.all_viewers) & set(self.service_identities)
         if clash:
             raise TopologyError(f"viewer names clash with service identities: {sorted(clash)}")
 
@@ -138,9 +146,17 @@ class Topology:
         return self.sim_services + tuple(p for robot in self.robots for p in self.robot_processes(robot))
 
     @property
+    def robot_viewers(self) -> tuple[str, ...]:
+        return tuple(host_viewer(robot) for robot in self.robots) if self.host_viewers else ()
+
+    @property
+    def all_viewers(self) -> tuple[str, ...]:
+        return self.viewers + self.robot_viewers
+
+    @property
     def client_identities(self) -> tuple[str, ...]:
         """Every identity that opens a client session: services and viewers."""
-        return self.service_identities + self.viewers
+        return self.service_identities + self.all_viewers
 
     @property
     def link_identities(self) -> tuple[str, ...]:
@@ -155,7 +171,8 @@ class Topology:
         """The clients that connect to `router` directly (viewers join the sim router)."""
         if router == SIM_ROUTER:
             return self.sim_services + self.viewers
-        return self.robot_processes(self._robot_of(router))
+        robot = self._robot_of(router)
+        return self.robot_processes(robot) + ((host_viewer(robot),) if self.host_viewers else ())
 
     def endpoint_of(self, router: str) -> str:
         return self.sim_endpoint if router == SIM_ROUTER else self.robot_endpoint(self._robot_of(router))
@@ -293,7 +310,7 @@ def access_control(topology: Topology, router: str) -> dict[str, object]:
     """The `access_control` section of `router`'s config."""
     ns = topology.namespace
     local_faces = faces(topology, router)
-    viewers = set(topology.viewers)
+    viewers = set(topology.all_viewers)
     service_faces = [f.id for f in local_faces if not f.carries <= viewers]
     viewer_faces = [f.id for f in local_faces if f.carries and f.carries <= viewers]
     rules: list[dict[str, object]] = [_rule("bus", "allow", ALL_MESSAGES, [f"{ns}/**"], ("ingress", "egress"))]
