@@ -50,8 +50,8 @@ def publish_mission_traffic(bus: Bus, t0: float, marker: str) -> None:
     jpeg = cv2.imencode(".jpg", np.zeros((48, 64, 3), np.uint8))[1].tobytes()
     for k in range(5):
         t = t0 + 0.5 * k
-        bus.publish(keys.pose("robot1"), RobotPose(stamp=t, x=-3.5 + 0.1 * k, y=0.0, yaw=0.1 * k))
-        bus.publish(keys.pose("robot2"), RobotPose(stamp=t, x=-3.5, y=1.0, yaw=0.0))
+        bus.publish(keys.pose_10hz("robot1"), RobotPose(stamp=t, x=-3.5 + 0.1 * k, y=0.0, yaw=0.1 * k))
+        bus.publish(keys.pose_10hz("robot2"), RobotPose(stamp=t, x=-3.5, y=1.0, yaw=0.0))
         bus.publish(
             keys.SIM_TRUTH,
             SimTruth(
@@ -76,7 +76,7 @@ def publish_mission_traffic(bus: Bus, t0: float, marker: str) -> None:
         )  # fmt: skip
     state = FsmState(stamp=t0 + 2, robot_id="robot1", state="NAVIGATING", previous="CHECK_ITEMS", reason=marker)
     bus.publish(keys.state("robot1"), state)
-    bus.put_raw(keys.pose("robot1"), b'{"stamp": -1}')
+    bus.put_raw(keys.pose_10hz("robot1"), b'{"stamp": -1}')
 
 
 class TestScene:

@@ -185,7 +185,7 @@ def publish_robots(bus: Bus, stamp: float) -> None:
     item = ItemTruth(item_id=0, colour=Colour.BLUE, value=15, x=1.5, y=-1.0, cluster=0)
     bus.publish(keys.SIM_TRUTH, SimTruth(stamp=stamp, robots=truth, items=[item], score=0))
     x, y, yaw = ROBOTS["robot1"]
-    bus.publish(keys.pose("robot1"), RobotPose(stamp=stamp, x=x, y=y, yaw=yaw))
+    bus.publish(keys.pose_10hz("robot1"), RobotPose(stamp=stamp, x=x, y=y, yaw=yaw))
 
 
 def listening_addresses(pid: int) -> set[str]:

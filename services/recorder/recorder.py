@@ -230,7 +230,7 @@ class Recorder:
 
     def start(self) -> None:
         self.log_arena()
-        self.subscribe(keys.ALL_POSES, RobotPose, self.on_pose)
+        self.subscribe(keys.ALL_POSES_10HZ, RobotPose, self.on_pose)  # it draws at 5 Hz
         self.subscribe(keys.SIM_TRUTH, SimTruth, self.on_truth)
         self.subscribe(keys.ALL_PLANS, NavPlan, self.on_plan)
         self.subscribe(keys.ALL_SCANS, LaserScan, self.on_scan)
