@@ -127,3 +127,6 @@ def non_negative(text: str) -> float:
     if not math.isfinite(value) or value < 0:
         raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
     return value
+
+
+robots = count(1, MAX_ROBOTS)  # a fleet size, as `auro up --robots` and `auro chaos --robots` take it

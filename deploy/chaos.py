@@ -47,7 +47,11 @@ from bus_schema.messages import FleetState, ItemLog, ItemLogHistory, ItemLogHist
 from bus_schema.world import ITEM_RULE_PERIOD, MAX_ROBOTS, robot_ids
 from bus_schema.zconfig import DEFAULT_PORT
 from deploy import procfile
+from deploy.argtypes import port as _port
+from deploy.argtypes import positive_seconds as _positive_seconds
+from deploy.argtypes import robots as _robots
 from deploy.claim_audit import ClaimAudit, DoubleClaim
+from deploy.outputs import build_summary, clean_outputs, writable_dir_problem
 from deploy.progress import MissionMonitor
 from deploy.runner import ROUTER, SIMULATOR, Child, Runner, RunnerConfig, RunResult, port_free
 
@@ -525,8 +529,6 @@ async def run_chaos(options: ChaosOptions, extra: Callable[[Bus, Chaos], Awaitab
     check_strategy(options.strategy)
     out = options.out.expanduser().resolve()
     out.mkdir(parents=True, exist_ok=True)
-    from deploy.cli import clean_outputs  # noqa: PLC0415  (deploy.cli imports this module lazily)
-
     clean_outputs(out)
     params = {
         "robots": str(options.robots), "seed": str(options.seed), "duration": f"{options.duration:g}",
@@ -619,8 +621,6 @@ def check_strategy(strategy: str) -> None:
 def write_summary(options: ChaosOptions, result: RunResult, monitor: MissionMonitor, out: Path) -> dict[str, Any]:
     """summary.json as `auro up` writes it (so whatever `auro up` reports, a referee block
     included, a chaos run reports too); returns it."""
-    from deploy.cli import build_summary  # noqa: PLC0415  (see run_chaos)
-
     args = argparse.Namespace(
         robots=options.robots, seed=options.seed, duration=options.duration, speed=options.speed,
         strategy=options.strategy, camera="fast", no_obstacles=False, odom_noise=None, lockstep=False, port=options.port,
@@ -705,9 +705,6 @@ def format_report(report: ChaosReport, planned: int) -> str:
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    from deploy.argtypes import port as _port  # noqa: PLC0415  (see run_chaos)
-    from deploy.argtypes import positive_seconds as _positive_seconds  # noqa: PLC0415
-    from deploy.cli import _robots  # noqa: PLC0415
 
     p = sub.add_parser(
         "chaos",
@@ -738,8 +735,6 @@ def cmd_chaos(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         parser.error(f"--kills must be 0..1000, got {args.kills}")
     if not port_free(args.port):
         parser.error(f"--port {args.port}: 127.0.0.1:{args.port} is already in use")
-    from deploy.cli import writable_dir_problem  # noqa: PLC0415  (see run_chaos)
-
     problem = writable_dir_problem(args.out)
     if problem:
         parser.error(f"--out: {problem}")

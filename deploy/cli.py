@@ -13,14 +13,11 @@ import json
 import logging
 import os
 import re
-import shutil
 import signal
 import sys
-import time
 import uuid
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import zenoh
 from rich.console import Console
@@ -33,24 +30,20 @@ from bus_schema.world import MAX_ROBOTS, occupancy_grid, robot_ids
 from bus_schema.zconfig import DEFAULT_PORT, env_namespace, mission_client
 from deploy import bag, bagger, compose, hosts, introspect, procfile, referee, replay
 from deploy import params as params_file
-from deploy.argtypes import count, positive_wall_seconds
+from deploy.argtypes import CAMERAS, positive_wall_seconds
 from deploy.argtypes import non_negative as _non_negative
 from deploy.argtypes import port as _port
 from deploy.argtypes import positive_seconds as _positive_seconds
+from deploy.argtypes import robots as _robots
 from deploy.argtypes import speed as _speed
+from deploy.outputs import EXIT_ON_SIGNAL, build_summary, clean_outputs, writable_dir_problem
 from deploy.progress import MissionMonitor, PlainDisplay, RichDisplay, show, watch_commands
-from deploy.provenance import git_state
 from deploy.runner import SIMULATOR, Runner, RunnerConfig, RunResult, port_free, port_listening
 from deploy.strategies import installed_strategies
 from services.recorder import view as live_view
 
 log = logging.getLogger("auro.cli")
 
-# What a previous run left in OUT; removed before a new run so results never mix.
-RUN_OUTPUTS = ("log.csv", "recording.rrd", "summary.json", "referee.json", "truth.jsonl", "bus.mcap")
-RUN_DIRS = ("logs",)
-CAMERAS = ("fast", "render")
-EXIT_ON_SIGNAL = {"interrupted": 128 + signal.SIGINT, "terminated": 128 + signal.SIGTERM}  # shell convention
 
 Command = Callable[[argparse.Namespace, argparse.ArgumentParser], int]
 
@@ -60,36 +53,10 @@ Command = Callable[[argparse.Namespace, argparse.ArgumentParser], int]
 
 
 
-_robots = count(1, MAX_ROBOTS)
-
-
 def _word(text: str) -> str:
     if not re.match(r"^[A-Za-z0-9_\-]{1,32}$", text):
         raise argparse.ArgumentTypeError(f"must be one word of letters, digits, _ or -, got {text!r}")
     return text
-
-
-def writable_dir_problem(path: Path) -> str | None:
-    """Why `path` cannot serve as an output folder, or None. Creates it when missing."""
-    if path.exists() and not path.is_dir():
-        return f"{path} exists and is not a folder"
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-        probe = path / f".auro-write-test-{uuid.uuid4().hex[:8]}"
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as exc:
-        return f"{path} cannot be written: {exc.strerror or exc}"
-    return None
-
-
-def clean_outputs(out: Path) -> None:
-    """Remove what a previous run wrote into `out`, so results never mix."""
-    for name in RUN_OUTPUTS:
-        (out / name).unlink(missing_ok=True)
-    for name in RUN_DIRS:
-        if (out / name).is_dir():
-            shutil.rmtree(out / name)
 
 
 # --- auro up -----------------------------------------------------------------------------
@@ -209,46 +176,6 @@ async def _run_mission(runner: Runner, monitor: MissionMonitor, console: Console
         await asyncio.gather(shower, return_exceptions=True)
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.remove_signal_handler(sig)
-
-
-def build_summary(
-    args: argparse.Namespace, result: RunResult, monitor: MissionMonitor, missing: list[str], out: Path
-) -> dict[str, Any]:
-    sim_seconds = monitor.sim_time
-    wall = result.mission_wall
-    return {
-        "robots": args.robots,
-        "seed": args.seed,
-        "duration": args.duration,
-        "speed": args.speed,
-        "strategy": args.strategy,
-        "camera": args.camera,
-        "obstacles": not args.no_obstacles,
-        "odom_noise": args.odom_noise,
-        "lockstep": args.lockstep,
-        "compose": getattr(args, "compose", False),
-        "sim_seconds": round(sim_seconds, 4),
-        "wall_seconds": round(wall, 3),
-        "real_time_factor": round(sim_seconds / wall, 4) if wall > 0 else 0.0,
-        # From the first to the last clock tick: excludes the simulator's own start-up.
-        "ticking_real_time_factor": round(monitor.real_time_factor(), 4),
-        "startup_seconds": round((result.sim_started or result.ended) - result.started, 3),
-        "total_wall_seconds": round(result.ended - result.started, 3),
-        "score": monitor.score,
-        "items": monitor.items(),
-        "restarts": result.restarts,
-        "exit_reason": result.reason,
-        "exit_detail": result.detail,
-        "exit_code": EXIT_ON_SIGNAL.get(result.reason, result.exit_code),  # auro up's own exit status (130 on ^C)
-        "simulator_exit_code": result.sim_returncode,
-        "missing_processes": missing,
-        "port": args.port,
-        "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "git": git_state(),
-        # The simulator's referee (its last atomic write of OUT/referee.json); None when it wrote none.
-        "referee": referee.load_block(out),
-        "outputs": {name: str(out / name) for name in RUN_OUTPUTS} | {"logs": str(out / "logs")},
-    }
 
 
 def cmd_up(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
@@ -465,7 +392,7 @@ def _register_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) ->
 
 
 def _register_chaos(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    from deploy import chaos  # noqa: PLC0415  (lazy: deploy.chaos imports helpers from here)
+    from deploy import chaos  # noqa: PLC0415  (lazy: only `auro chaos` needs it)
 
     chaos.register(sub)
 

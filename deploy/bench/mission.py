@@ -20,7 +20,7 @@ from deploy import argtypes as a
 from deploy.bench import launch, plot, results
 from deploy.bench.launch import MissionSpec
 from deploy.bench.results import ORACLE, run_name
-from deploy.cli import writable_dir_problem
+from deploy.outputs import writable_dir_problem
 from deploy.provenance import git_state
 from deploy.strategies import installed_strategies as available_strategies
 

@@ -39,7 +39,7 @@ from deploy import argtypes as a
 from deploy import cli
 from deploy.bench import launch, probe
 from deploy.bench.launch import MissionSpec
-from deploy.cli import writable_dir_problem
+from deploy.outputs import writable_dir_problem
 from deploy.provenance import git_state
 from deploy.strategies import installed_strategies as available_strategies
 
@@ -625,7 +625,7 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
             "of each bus key, both per sim second, and the real-time factor: tables, profile.json and profile.md."
         ),
     )
-    p.add_argument("--robots", type=a.count(1, MAX_ROBOTS), default=3, help=f"fleet size 1..{MAX_ROBOTS} (default %(default)s)")
+    p.add_argument("--robots", type=a.robots, default=3, help=f"fleet size 1..{MAX_ROBOTS} (default %(default)s)")
     p.add_argument("--duration", type=a.positive_seconds, default=60.0, help="mission length [sim s] (default %(default)g)")
     p.add_argument("--seed", type=int, default=0, help="item placement seed (default %(default)s)")
     p.add_argument("--camera", choices=a.CAMERAS, default="fast", help="camera mode (default %(default)s)")

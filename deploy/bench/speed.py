@@ -20,7 +20,7 @@ from typing import Any
 from deploy import argtypes as a
 from deploy.bench import launch, probe
 from deploy.bench.launch import MissionSpec, PortPool
-from deploy.cli import writable_dir_problem
+from deploy.outputs import writable_dir_problem
 from deploy.strategies import installed_strategies as available_strategies
 
 
