@@ -25,7 +25,7 @@ from bus_schema.messages import (
 )
 from services.controller.fleet import FleetStrategy
 from services.controller.fleet_plan import Explorer
-from services.controller.oracle import OracleParams, OracleStrategy, held_cluster, resolve_claims, truth_items
+from services.controller.oracle import OracleParams, OracleStrategy, TruthBelief, held_cluster, resolve_claims, truth_items
 from services.controller.strategy import Action, Event, Log, Publish, SendGoal, Snapshot, StrategyContext, load_strategy
 from services.world_model.fusion import Coverage
 
@@ -158,6 +158,13 @@ class TestOracleStrategy:
             h = Harness(explorer)
         assert "GROUND TRUTH" in caplog.text
         assert any(isinstance(a, Log) and "GROUND TRUTH" in a.message for a in h.step())
+
+    def test_is_the_fleet_strategy_on_the_truth_belief(self, explorer: Explorer) -> None:
+        """No method of the fleet strategy is overridden: only its belief differs."""
+        overrides = [n for n, v in vars(OracleStrategy).items() if callable(v) and not isinstance(v, type) and n != "__init__"]
+        assert overrides == []
+        assert isinstance(Harness(explorer).strategy.belief, TruthBelief)
+        assert OracleStrategy.extra_inputs == TruthBelief.inputs
 
     def test_waits_for_the_truth(self, explorer: Explorer) -> None:
         """Without ground truth it sends nothing at all (no blind exploring)."""

@@ -1,6 +1,8 @@
 """Unit tests of the fleet strategy's state machine on a fake clock: claims before chasing,
 approach corrected by fresh detections, a missed pickup noticed and searched for, and keep-outs
-around cheaper items while holding."""
+around cheaper items while holding. The tests that apply to both beliefs run on both: the shared
+map (`fleet`: the world model's map and grants) and the ground truth (`oracle`: the same state
+machine on sim/truth, grants settled between the robots' FleetStates)."""
 
 from __future__ import annotations
 
@@ -14,19 +16,24 @@ from test_fleet_world_model import detect
 from bus_schema import keys
 from bus_schema.messages import (
     ITEM_VALUES,
+    ClusterTruth,
     Colour,
     FleetState,
     ItemHolder,
     ItemHolders,
     ItemList,
+    ItemTruth,
     NavPlan,
     NavState,
     RobotPose,
+    RobotTruth,
+    SimTruth,
     WorldItem,
     WorldItems,
 )
 from services.controller.fleet import FleetStrategy, State
 from services.controller.fleet_plan import Explorer
+from services.controller.oracle import OracleStrategy
 from services.controller.strategy import Action, Event, GoalResponse, NavResult, Publish, SendGoal, Snapshot, StrategyContext
 from services.world_model.fusion import Coverage
 
@@ -36,11 +43,17 @@ def explorer() -> Explorer:
     return Explorer(*Coverage().centres())
 
 
-class Harness:
-    """Drives a FleetStrategy 10 ms per step with a shared map the test controls."""
+BELIEFS = ("shared", "truth")  # the fleet's shared-map belief, the oracle's ground-truth belief
 
-    def __init__(self, explorer: Explorer) -> None:
-        self.fleet = FleetStrategy(StrategyContext("robot1", robots=2, nonce="t"), explorer=explorer)
+
+class Harness:
+    """Drives a FleetStrategy 10 ms per step with a map the test controls: as the world model's
+    map (belief "shared") or as the simulator's ground truth (belief "truth", the oracle)."""
+
+    def __init__(self, explorer: Explorer, belief: str = "shared") -> None:
+        ctx = StrategyContext("robot1", robots=2, nonce="t")
+        self.truth = belief == "truth"
+        self.fleet = OracleStrategy(ctx, explorer=explorer) if self.truth else FleetStrategy(ctx, explorer=explorer)
         self.now = 1.0
         self.pose = (-1.5, 0.0, 0.0)
         self.map: list[WorldItem] = []
@@ -62,8 +75,9 @@ class Harness:
         ]  # fmt: skip
 
     def grant_wanted(self) -> None:
-        """Play the world model: grant whatever robot1 wants and nobody else holds."""
-        if self.state is not None:
+        """Play the world model: grant whatever robot1 wants and nobody else holds (on the truth,
+        the oracle settles its own grants)."""
+        if self.state is not None and not self.truth:
             for tid in self.state.want:
                 old = next(i for i in self.map if i.item_id == tid)
                 if old.claimed_by is None:
@@ -81,6 +95,12 @@ class Harness:
                 ItemHolder(robot_id="robot1", holding_item=self.holding, item_colour=self.colour if self.holding else None,
                            item_value=ITEM_VALUES[self.colour] if self.holding else 0)])},
         }  # fmt: skip
+        if self.truth:
+            del extras["world"]
+            extras["truth"] = {"sim/truth": self.sim_truth()}
+            extras["fleet"] = {f"{i.claimed_by}/fleet/state": FleetState(
+                stamp=self.now, robot_id=i.claimed_by, want=[i.item_id], claimed=[i.item_id], task="PICKUP")
+                for i in self.map if i.claimed_by not in (None, "robot1")}  # fmt: skip
         if self.plan is not None:
             extras["plans"] = {keys.nav_plan("robot1"): self.plan}
         frame = ItemList(stamp=self.now, items=detect(self.pose, self.seen)) if self.seen else None
@@ -89,6 +109,26 @@ class Harness:
         for a in self.published():
             self.state = a
         return self.last
+
+    def sim_truth(self) -> SimTruth:
+        """The map as ground truth: each item in a cluster of its own, centred where the map's is."""
+        x, y, yaw = self.pose
+        return SimTruth(
+            stamp=self.now, robots=[RobotTruth(robot_id="robot1", x=x, y=y, yaw=yaw, holding=None)], score=0,
+            items=[ItemTruth(item_id=i.item_id, colour=i.colour, value=i.value, x=i.x, y=i.y, cluster=i.item_id)
+                   for i in self.map if not i.predicted],
+            clusters=[ClusterTruth(index=i.item_id, colour=i.colour, x=i.cluster_x, y=i.cluster_y) for i in self.map],
+        )  # fmt: skip
+
+    def until_granted(self, limit: int = 50) -> list[Action]:
+        """Step until robot1 approaches (the shared map's grant shows at once; the oracle settles
+        its own after claim_settle); the actions of that step."""
+        for _ in range(limit):
+            self.grant_wanted()
+            acts = self.step()
+            if self.fleet.state == State.APPROACH.value:
+                break
+        return acts
 
     def run(self, steps: int, *first: Event) -> list[Action]:
         out = list(self.step(*first))
@@ -102,26 +142,31 @@ def goals(actions: Sequence[Action]) -> list[SendGoal]:
     return [a for a in actions if isinstance(a, SendGoal)]
 
 
+@pytest.fixture(params=BELIEFS)
+def belief(request: pytest.FixtureRequest) -> str:
+    return str(request.param)
+
+
 class TestClaims:
-    def test_chases_only_after_the_grant(self, explorer: Explorer) -> None:
-        """The robot asks for the item and sends no item goal until the map says it is its own."""
-        h = Harness(explorer)
+    def test_chases_only_after_the_grant(self, explorer: Explorer, belief: str) -> None:
+        """The robot asks for the item and sends no item goal until its belief grants it."""
+        h = Harness(explorer, belief)
         h.world(7, Colour.BLUE, 0.0, 0.0)
         acts = h.step() + h.step()
         assert h.fleet.state == State.CLAIM.value
         assert not [g for g in goals(acts) if g.goal.behaviour == "ITEM"]
         states = [a.message for a in acts if isinstance(a, Publish) and isinstance(a.message, FleetState)]
         assert any(s.want == [7] and s.claimed == [] for s in states)
-        h.grant_wanted()
-        acts = h.step()
+        acts = h.until_granted()
         assert h.fleet.state == State.APPROACH.value
         (goal,) = goals(acts)
         assert (goal.goal.x, goal.goal.y) == pytest.approx((0.0, 0.0))
         assert any(s.claimed == [7] for s in h.published())
 
-    def test_an_item_claimed_by_another_robot_is_left_alone(self, explorer: Explorer) -> None:
-        """Another robot's grant takes the item out of this robot's options."""
-        h = Harness(explorer)
+    def test_an_item_claimed_by_another_robot_is_left_alone(self, explorer: Explorer, belief: str) -> None:
+        """Another robot's grant takes the item out of this robot's options (on the truth: it
+        waits near home rather than explore)."""
+        h = Harness(explorer, belief)
         h.world(7, Colour.BLUE, 0.0, 0.0, claimed_by="robot2")
         acts = h.run(5)
         assert h.fleet.state == State.EXPLORE.value
@@ -143,12 +188,12 @@ class TestApproach:
 
 
 class TestMissedPickup:
-    def test_arriving_without_the_item_searches_then_gives_up(self, explorer: Explorer) -> None:
+    def test_arriving_without_the_item_searches_then_gives_up(self, explorer: Explorer, belief: str) -> None:
         """Goal reached, not holding: it sweeps the spot (a step on, then to either side), backs
         off to look again, and after its tries leaves the item."""
-        h = Harness(explorer)
+        h = Harness(explorer, belief)
         h.world(7, Colour.BLUE, 0.0, 0.0)
-        acts = h.run(5)
+        acts = h.run(5) + h.until_granted()
         assert h.fleet.state == State.APPROACH.value
         searched: list[tuple[float, float]] = []
         for _ in range(3 + h.fleet.params.search_tries + 1):
@@ -210,11 +255,11 @@ class TestProspect:
 
 
 class TestKeepOut:
-    def test_a_holding_robot_keeps_out_of_cheaper_items_and_of_newly_seen_ones(self, explorer: Explorer) -> None:
+    def test_a_holding_robot_keeps_out_of_cheaper_items_and_of_newly_seen_ones(self, explorer: Explorer, belief: str) -> None:
         """Holding BLUE, the home goal keeps out of the known RED and GREEN (the arena would swap
         them in) but not of another BLUE; a RED that shows up next to the plan later re-sends the
         goal with it added."""
-        h = Harness(explorer)
+        h = Harness(explorer, belief)
         h.holding = True
         h.world(1, Colour.RED, -2.5, 0.0)
         h.world(2, Colour.GREEN, -2.0, 0.6)

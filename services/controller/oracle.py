@@ -7,15 +7,18 @@ score as a fraction of what robots with perfect knowledge achieve on the same se
 product strategy, and the controller logs a WARNING when it is loaded.
 
 What it is: `FleetStrategy` (options by value per round-trip time, upgrades through the swap rule
-with their cluster bonus, keep-outs around cheaper items while holding, per-robot home lanes) fed
-by ground truth instead of the shared world model and its own camera:
+with their cluster bonus, keep-outs around cheaper items while holding, per-robot home lanes),
+the same state machine with no override, on a `TruthBelief` instead of the shared-map belief
+(services.controller.belief): ground truth in place of the shared world model and its own camera:
 
 - the item map is the truth: every free item, exact position, exact respawn cluster centre, never
   a predicted respawn, never a missed or ghost item, nothing to explore for;
 - the held item's cluster is known exactly, so every upgrade's bonus is computed on the truth;
 - claims need no world model: each oracle robot resolves them from the robots' own FleetState
   messages by one deterministic rule (`resolve_claims`), so two robots never chase one item for
-  longer than a claim round trip.
+  longer than a claim round trip;
+- the belief is complete (nothing is hidden), so the strategy never explores nor prospects: an
+  idle oracle robot waits near home for a respawn or a better rate.
 
 So the oracle bounds what better perception and coordination could add to the fleet's planning;
 it is not a proven optimum of the collection problem (its choices are the same greedy renewal
@@ -32,16 +35,12 @@ from typing import ClassVar
 from pydantic import BaseModel
 
 from bus_schema import keys
-from bus_schema.messages import (
-    Colour,
-    FleetState,
-    MissionInfo,
-    SimTruth,
-)
-from services.controller.fleet import FleetParams, FleetStrategy, State
+from bus_schema.messages import FleetState, MissionInfo, SimTruth
+from services.controller.belief import COMMON_INPUTS, Belief, Claims, Frame, Inputs
+from services.controller.fleet import FleetStrategy
 from services.controller.fleet_plan import Explorer, ItemView
-from services.controller.strategy import Action, Log, Snapshot, StrategyContext
-from services.world_model import camera
+from services.controller.fleet_types import FleetParams
+from services.controller.strategy import Snapshot, StrategyContext
 
 log = logging.getLogger("auro.controller.oracle")
 
@@ -120,85 +119,74 @@ def held_cluster(truth: SimTruth, robot: str) -> tuple[float, float] | None:
     return (cluster.x, cluster.y) if cluster is not None else None
 
 
-# --- the strategy ----------------------------------------------------------------------------------
+# --- the belief and the strategy -------------------------------------------------------------------
 
 
-class OracleStrategy(FleetStrategy):
-    """The fleet strategy on ground truth (benchmarks only; see the module docstring)."""
+class TruthBelief(Belief):
+    """The simulator's ground truth as a fleet robot's belief (benchmarks only; see the module
+    docstring): the truth's free items with exact clusters, grants by `resolve_claims`, no camera."""
 
-    name = "oracle"
-    prospect: ClassVar[bool] = False  # nothing is hidden from it
-    # The fleet's inputs, with the truth in place of the world model's map and coverage.
-    extra_inputs: ClassVar[dict[str, tuple[str, type[BaseModel]]]] = {
-        name: spec for name, spec in FleetStrategy.extra_inputs.items() if name not in ("world", "coverage")
+    inputs: ClassVar[Inputs] = {
+        **COMMON_INPUTS,
+        "truth": (keys.SIM_TRUTH, SimTruth),
+        "mission": (keys.SIM_MISSION, MissionInfo),
     }
-    extra_inputs["truth"] = (keys.SIM_TRUTH, SimTruth)
-    extra_inputs["mission"] = (keys.SIM_MISSION, MissionInfo)
+    complete: ClassVar[bool] = True
+    warning: ClassVar[str | None] = GROUND_TRUTH_WARNING
 
-    def __init__(
-        self,
-        ctx: StrategyContext,
-        params: FleetParams | None = None,
-        *,
-        oracle: OracleParams | None = None,
-        explorer: Explorer | None = None,
-    ) -> None:
-        super().__init__(ctx, params, explorer=explorer)
+    def __init__(self, robot: str, params: FleetParams, *, focal_length: float, oracle: OracleParams | None = None) -> None:
+        super().__init__(robot, params, focal_length=focal_length)
         self.oracle = oracle or OracleParams()
         self.truth: SimTruth | None = None
-        self._warned = False
         log.warning(GROUND_TRUTH_WARNING)
 
-    # Ground truth replaces the world model and this robot's own camera.
+    def ready(self, snap: Snapshot) -> bool:
+        # Nothing is known without the truth: wait for it.
+        return self.truth is not None or any(isinstance(m, SimTruth) for m in snap.extras.get("truth", {}).values())
 
-    def _ingest(self, snap: Snapshot) -> None:
-        super()._ingest(snap)
+    def _ingest_map(self, snap: Snapshot) -> None:
         for msg in snap.extras.get("truth", {}).values():
             if isinstance(msg, SimTruth) and (self.truth is None or msg.stamp >= self.truth.stamp):
                 self.truth = msg
         truth = self.truth
-        if truth is None:
-            return
-        if truth.stamp > self.map_stamp:
+        if truth is not None and truth.stamp > self.map_stamp:
             self.map_stamp = truth.stamp
-            self.world_items = truth_items(truth)
-        settled = self._state is State.CLAIM and snap.now - self.claim_since >= self.oracle.claim_settle
+            self.items = truth_items(truth)
+
+    def _ingest_claims(self, snap: Snapshot, claims: Claims) -> None:
+        if self.truth is None:
+            return
+        since = claims.claiming_since
+        settled = since is not None and snap.now - since >= self.oracle.claim_settle
         self.granted = resolve_claims(
-            self.ctx.robot, self.want, self.claimed, self.peers, now=snap.now, settled=settled, params=self.oracle
+            self.robot, claims.want, claims.claimed, self.peers, now=snap.now, settled=settled, params=self.oracle
         )
 
-    def _map_fresh(self, now: float) -> bool:
-        # The truth is the map; before it arrives the robot waits rather than explore blind.
-        return self.truth is not None and now - self.map_stamp <= self.params.map_stale
+    def fresh(self, now: float) -> bool:
+        # The truth is the map; before it arrives nothing is fresh.
+        return self.truth is not None and super().fresh(now)
 
-    def _own_frame(self, snap: Snapshot) -> list[tuple[camera.Measurement, Colour]]:
-        return []
+    def own_frame(self, snap: Snapshot) -> Frame:
+        return []  # the truth replaces this robot's own camera
 
-    def _holding_events(self, snap: Snapshot, actions: list[Action]) -> None:
-        super()._holding_events(snap, actions)
-        if self.truth is not None and self.holding is not None:
-            exact = held_cluster(self.truth, self.ctx.robot)
-            if exact is not None:
-                self.held_cluster = exact
+    def exact_held_cluster(self) -> tuple[float, float] | None:
+        return held_cluster(self.truth, self.robot) if self.truth is not None else None
 
-    def step(self, snap: Snapshot) -> list[Action]:
-        actions: list[Action] = []
-        if not self._warned:
-            self._warned = True
-            actions.append(Log(GROUND_TRUTH_WARNING, logging.WARNING))
-        if self.truth is None and not any(isinstance(m, SimTruth) for m in snap.extras.get("truth", {}).values()):
-            return actions  # nothing is known without the truth: wait for it
-        return actions + super().step(snap)
 
-    def _start_explore(self, snap: Snapshot, actions: list[Action], why: str) -> None:
-        # Nothing is hidden from the oracle: instead of exploring, wait at home for a respawn or
-        # a better rate (re-decided every replan period).
-        pose = snap.pose
-        assert pose is not None
-        self.option = None
-        self._go(State.EXPLORE, f"{why}: waiting", actions)
-        if self.goal is None and pose.x > -2.8:
-            self._send(snap, "EXPLORE", -2.8, max(-2.0, min(2.0, pose.y)), actions, tolerance=0.3, expected=20.0)
+class OracleStrategy(FleetStrategy):
+    """The fleet strategy on the truth belief (benchmarks only; see the module docstring)."""
+
+    name = "oracle"
+    belief_type: ClassVar[type[Belief]] = TruthBelief
+    extra_inputs: ClassVar[dict[str, tuple[str, type[BaseModel]]]] = dict(TruthBelief.inputs)
+
+    def __init__(
+        self, ctx: StrategyContext, params: FleetParams | None = None, *, oracle: OracleParams | None = None,
+        explorer: Explorer | None = None,
+    ) -> None:  # fmt: skip
+        p = params or FleetParams()
+        belief = TruthBelief(ctx.robot, p, focal_length=ctx.focal_length, oracle=oracle)
+        super().__init__(ctx, p, explorer=explorer, belief=belief)
 
 
 STRATEGY = OracleStrategy
