@@ -4,16 +4,21 @@ short secure mission on loopback run by `auro up --secure` itself."""
 
 from __future__ import annotations
 
+import asyncio
 import json
 import re
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 from conftest import ROOT, free_port
 
+from bus_schema import keys
+from bus_schema.bus import Bus
 from bus_schema.world import robot_ids
+from bus_schema.zconfig import ZenohSettings
 from deploy import hosts, procfile
 from deploy.secure import configs
 
@@ -146,6 +151,32 @@ class TestHostViewerAcl:
         assert topology.router_of("viewer-robot2") == "router-robot2"
         plain = configs.Topology(robots=ROBOTS, cert_dir=tmp_path)
         assert "viewer-robot1" not in plain.client_identities  # off by default: the examples stay as they are
+
+
+class TestWatcher:
+    """A robot host's stand-in for the simulator, on a real router (liveliness tokens)."""
+
+    async def test_it_ends_0_once_the_simulator_has_come_and_gone(self, bus: Bus, zsettings: ZenohSettings) -> None:
+        watcher = asyncio.create_task(hosts.watch(zsettings, ("logger", "simulator")))
+        logger: Any = bus.declare_token(keys.alive("logger"))
+        await asyncio.sleep(0.5)
+        assert not watcher.done()  # the sim host is up, its simulator not yet
+        simulator: Any = bus.declare_token(keys.alive("simulator"))
+        await asyncio.sleep(0.5)
+        assert not watcher.done()  # the mission runs
+        simulator.undeclare()
+        assert await asyncio.wait_for(watcher, 15) == 0
+        logger.undeclare()
+
+    async def test_it_ends_1_when_the_sim_host_goes_away_before_its_simulator_started(
+        self, bus: Bus, zsettings: ZenohSettings
+    ) -> None:
+        watcher = asyncio.create_task(hosts.watch(zsettings, ("logger", "simulator")))
+        logger: Any = bus.declare_token(keys.alive("logger"))
+        await asyncio.sleep(0.5)
+        assert not watcher.done()
+        logger.undeclare()
+        assert await asyncio.wait_for(watcher, 15) == 1
 
 
 def test_auro_up_refuses_a_robot_host_without_connect_with_exit_2(tmp_path: Path) -> None:
