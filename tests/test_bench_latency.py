@@ -45,7 +45,7 @@ async def test_round_trips_to_a_live_item_assessment(
         await watch.wait_for(lambda tokens: keys.alive("item_assessment") in tokens, timeout=30)
         probe.start()
         await asyncio.sleep(0.3)
-        assert probe.rtts == [] and probe.lost == 0  # inactive: no query sent
+        assert probe.rtts == [] and probe.lost_sent == []  # inactive: no query sent
         probe.active.set()
         for _ in range(200):
             if len(probe.rtts) >= 20:
@@ -55,5 +55,5 @@ async def test_round_trips_to_a_live_item_assessment(
     finally:
         await asyncio.to_thread(probe.stop)
         await asyncio.to_thread(session.close)
-    assert len(probe.rtts) >= 20 and probe.lost == 0
+    assert len(probe.rtts) >= 20 and probe.lost_sent == []
     assert all(0.0 < rtt < 2.0 for rtt in probe.rtts)

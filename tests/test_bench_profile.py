@@ -178,6 +178,21 @@ class TestFigures:
         assert "clock not seen" in text and "ticking CPU s" not in text
 
 
+    def test_query_round_trips_in_milliseconds(self) -> None:
+        """The probe's round trips become n, nearest-rank percentiles and max in ms, with the losses."""
+        rtts = tuple(0.001 * k for k in range(1, 101))  # 1 .. 100 ms
+        m = p.Measurement(*[getattr(measurement(), f) for f in ("cpu", "pids", "counts", "own_cpu", "first", "last")],
+                          query_rtts=rtts, queries_lost=2)  # fmt: skip
+        q = p.figures(m, 20.0, 30.0, None)["queries"]
+        assert (q["n"], q["p50"], q["p99"], q["max"], q["lost"]) == (100, 50.0, 99.0, 100.0, 2)
+        line = p.query_line(q)
+        assert line is not None and "p99 99.00 ms" in line and "2 lost" in line
+        assert p.query_line(p.figures(measurement(), 20.0, 30.0, None)["queries"]) == (
+            "query round trips (svc/item_assessment): none measured, 0 lost"
+        )
+        assert p.query_line(None) is None  # a profile.json written before queries were timed
+
+
 class TestTables:
     def test_markdown_table_aligns_numbers_right_and_escapes_pipes(self) -> None:
         """A Markdown table: bold title, header, alignment row (text left, numbers right), escaped `|`."""
@@ -267,3 +282,6 @@ class TestRealProfile:
         md = (tmp_path / "profile.md").read_text(encoding="utf-8")
         assert "| controller-robot1 |" in md and "auro/{robot}/odom" in md
         assert "CPU per kind" in text and "auro/clock" in text
+        queries = profile["queries"]  # item-assessment round trips timed while the clock advanced
+        assert queries["n"] > 0 and queries["lost"] == 0 and 0 < queries["p50"] <= queries["p99"] <= queries["max"]
+        assert "query round trips" in md

@@ -43,7 +43,8 @@ def percentiles(samples: Sequence[float]) -> dict[str, float | int | None]:
 
 
 class QueryProbe:
-    """Times item-assessment round trips on `session` until `stop()`; `rtts` [s] and `lost`."""
+    """Times item-assessment round trips on `session` until `stop()`: `rtts` [s] of the answered
+    ones, and `lost_sent` (time.monotonic() when sent) of those that got no valid reply."""
 
     def __init__(self, session: zenoh.Session, namespace: str, period: float = QUERY_PERIOD) -> None:
         self._session = session
@@ -53,11 +54,16 @@ class QueryProbe:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="query-probe", daemon=True)
         self.rtts: list[float] = []
-        self.lost = 0
+        self.lost_sent: list[float] = []
         self.active = threading.Event()  # set by the caller while the mission ticks
 
     def start(self) -> None:
         self._thread.start()
+
+    def lost_before(self, wall: float) -> int:
+        """Queries lost that were sent before `wall` (time.monotonic()): at the end of a mission,
+        those sent after its last clock advance went to services that were shutting down."""
+        return sum(1 for sent in self.lost_sent if sent < wall)
 
     def stop(self) -> None:
         self._stop.set()
@@ -80,13 +86,12 @@ class QueryProbe:
         while not self._stop.wait(self._period):
             if not self.active.is_set():
                 continue
+            sent = time.monotonic()
             try:
                 rtt = self._once()
             except zenoh.ZError:
                 rtt = None
-            if not self.active.is_set():
-                continue  # the mission ended during the query: neither a sample nor a loss
             if rtt is None:
-                self.lost += 1
+                self.lost_sent.append(sent)
             else:
                 self.rtts.append(rtt)

@@ -38,12 +38,14 @@ from bus_schema.zconfig import build_config, env_namespace, mission_client
 from deploy import argtypes as a
 from deploy import cli
 from deploy.bench import launch, probe
+from deploy.bench.latency import QUERY_PERIOD, QueryProbe, percentiles
 from deploy.bench.launch import MissionSpec
 from deploy.outputs import writable_dir_problem
 from deploy.provenance import git_state
 from deploy.strategies import installed_strategies as available_strategies
 
 POLL_PERIOD = 0.25  # [s] wall between two CPU polls of the process tree
+STALLED = 1.0  # [s] wall without a clock advance after which the mission counts as not ticking (queries pause)
 ROOT = Path(__file__).resolve().parents[2]
 RUNNER = "auro up"
 # `auro up` flags that `bench profile` sets itself (from its own options) and --up-args may not change.
@@ -215,6 +217,8 @@ class Measurement:
     own_cpu: float  # [s] this process during the whole run
     first: Window | None
     last: Window | None
+    query_rtts: tuple[float, ...] = ()  # [s] item-assessment round trips while the clock advanced
+    queries_lost: int = 0
 
     @property
     def window(self) -> tuple[Window, Window] | None:
@@ -313,6 +317,12 @@ def figures(
             "kernel_tree_cpu_seconds": _r(tree_cpu) if tree_cpu is not None else None,
             "profiler_cpu_seconds": _r(m.own_cpu),
             "profiler_ticking_cpu_seconds": _r(last.own_cpu - first.own_cpu) if last and first else None,
+        },
+        "queries": {
+            "key": keys.SVC_ITEM_ASSESSMENT,
+            "period_s": QUERY_PERIOD,
+            **{k: (_r(1e3 * v, 3) if isinstance(v, float) else v) for k, v in percentiles(m.query_rtts).items()},
+            "lost": m.queries_lost,
         },
         "traffic": {
             "namespace": namespace,
@@ -421,9 +431,25 @@ def headline(profile: Mapping[str, Any]) -> str:
     )
 
 
+def query_line(queries: Mapping[str, Any] | None) -> str | None:
+    """The query round trips as one line (None for a profile made before they were measured)."""
+    if not queries:
+        return None
+    if not queries["n"]:
+        return f"query round trips ({queries['key']}): none measured, {queries['lost']} lost"
+    return (
+        f"query round trips ({queries['key']}, one every {queries['period_s']:g} s wall while the clock advanced): "
+        f"n {queries['n']}, p50 {queries['p50']:.2f} ms, p90 {queries['p90']:.2f} ms, p99 {queries['p99']:.2f} ms, "
+        f"max {queries['max']:.2f} ms, {queries['lost']} lost"
+    )
+
+
 def footer(profile: Mapping[str, Any]) -> list[str]:
     cpu = profile["cpu"]
     out = []
+    line = query_line(profile.get("queries"))
+    if line is not None:
+        out.append(line)
     kernel = cpu["kernel_tree_cpu_seconds"]
     if kernel is not None:
         out.append(f"polled CPU total {cpu['total']['cpu_seconds']:.2f} s; the kernel's total for the tree {kernel:.2f} s")
@@ -487,11 +513,18 @@ class Profiler:
         self._clock_seen: asyncio.Event | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._own_start = _own_cpu()
+        self.queries: QueryProbe | None = None
 
     def measurement(self) -> Measurement:
+        rtts: tuple[float, ...] = ()
+        lost = 0
+        if self.queries is not None:  # a query lost after the last clock advance met a stopping service
+            rtts = tuple(self.queries.rtts)
+            lost = self.queries.lost_before(self.last.wall) if self.last is not None else len(self.queries.lost_sent)
         return Measurement(
-            self.tracker.totals(), self.tracker.pids(), dict(self.counts), _own_cpu() - self._own_start, self.first, self.last
-        )
+            self.tracker.totals(), self.tracker.pids(), dict(self.counts), _own_cpu() - self._own_start, self.first,
+            self.last, rtts, lost,
+        )  # fmt: skip
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         # zenoh thread: count, nothing more. Whole-tuple stores keep a dict copy on the loop consistent.
@@ -540,6 +573,10 @@ class Profiler:
         await probe.wait_listening(port)
         session = await asyncio.to_thread(zenoh.open, build_config(mission_client(port, self.namespace)))
         subscriber = session.declare_subscriber(f"{self.namespace}/**", self._on_sample)  # undeclared by close()
+        # Round trips are timed only while the clock advances: a query lost in the start-up or the
+        # shutdown (services gone) is not the mission's.
+        self.queries = QueryProbe(session, self.namespace)
+        self.queries.start()
         try:
             while True:
                 self.poll(root)
@@ -549,12 +586,19 @@ class Profiler:
                         self.first = self.last = self._window(stamp)
                     elif self.last is not None and stamp > self.last.stamp:
                         self.last = self._window(stamp)
+                advancing = self.last is not None and time.monotonic() - self.last.wall < STALLED
+                if advancing:
+                    self.queries.active.set()
+                else:
+                    self.queries.active.clear()
                 if self.first is None:
                     with contextlib.suppress(TimeoutError):  # wake at once on the first clock sample
                         await asyncio.wait_for(self._clock_seen.wait(), self.period)
                 else:
                     await asyncio.sleep(self.period)
         finally:
+            self.queries.active.clear()
+            await asyncio.to_thread(self.queries.stop)
             await asyncio.to_thread(session.close)
             del subscriber
 
