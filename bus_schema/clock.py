@@ -25,7 +25,7 @@ from collections.abc import AsyncIterator
 from bus_schema import keys
 from bus_schema.bus import Bus, Envelope, RateLimitedLog
 from bus_schema.messages import Clock as ClockMsg
-from bus_schema.messages import PaceAck
+from bus_schema.messages import MissionInfo, PaceAck
 
 INPUT_EPSILON = 1e-6  # [s] an INPUT ack's `awaiting` lies this far past the newest handled stamp
 # How far sim time may plausibly run between two clock samples. The simulator publishes at least
@@ -63,7 +63,13 @@ class Clock:
         self.started = asyncio.Event()
         self._waiters: list[tuple[float, int, asyncio.Future[None]]] = []
         self._seq = itertools.count()
-        if not input_driven:  # an input-driven participant only acks: it never waits for the clock
+        # An input-driven participant only acks, and only while the simulator's clock waits for
+        # those acks (the exact lock step; `MissionInfo.input_acks`, assumed until it says
+        # otherwise): it never waits for the clock itself.
+        self.input_acks = True
+        if input_driven:
+            bus.latest(keys.SIM_MISSION, MissionInfo).on_update.append(self._on_mission)
+        else:
             self._sub = bus.latest(keys.CLOCK, ClockMsg)
             self._sub.on_update.append(self._on_clock)
         self._pace_key = keys.pace(participant) if participant else None
@@ -87,6 +93,9 @@ class Clock:
         self._accepted_at = env.received
         self._advance(stamp)
 
+    def _on_mission(self, env: Envelope[MissionInfo]) -> None:
+        self.input_acks = env.msg.input_acks
+
     def _advance(self, stamp: float) -> None:
         self.now = stamp
         self.started.set()
@@ -108,7 +117,8 @@ class Clock:
         awaiting = round(stamp + INPUT_EPSILON, 9)
         if awaiting > self._last_ack:
             self._last_ack = awaiting
-            self._bus.publish(self._pace_key, PaceAck(participant=self.participant or "", awaiting=awaiting))
+            if self.input_acks:
+                self._bus.publish(self._pace_key, PaceAck(participant=self.participant or "", awaiting=awaiting))
 
     async def wait_started(self, timeout: float | None = None) -> float:
         """Wait for the first clock tick; returns the sim time."""

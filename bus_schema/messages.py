@@ -379,6 +379,11 @@ class MissionInfo(Message):
     duration: Finite = Field(gt=0.0, description="mission length [sim s]")
     obstacles: bool
     camera: str
+    input_acks: bool = Field(
+        True,
+        description="whether the clock waits for the input-driven participants' acks (the exact lock step); "
+        "when false they may leave them out",
+    )
 
 
 # --- fleet: shared world model and claims (the `fleet` strategy) ------------------------------

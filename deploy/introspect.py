@@ -689,7 +689,8 @@ def pace_text(state: PaceState | None, clock: float | None) -> str:
         return "-"
     kind = "input-driven" if state.input_driven else "paced loop"
     if state.awaiting is None:
-        return f"{kind}: no ack in the window"
+        # Input-driven participants ack only while the clock waits for them (the lock step).
+        return f"{kind}: no ack in the window" + (" (it acks only in the lock step)" if state.input_driven else "")
     if clock is None:
         return f"{kind}: awaits sim {state.awaiting:.3f} s, no clock seen"
     if state.awaiting > clock:

@@ -49,8 +49,10 @@ class Refused(Exception):
 
 def choose(samples: Sequence[bag.Sample], patterns: Sequence[str], namespace: str) -> list[bag.Sample]:
     """The recorded samples to replay: those on keys the patterns name, and every clock sample,
-    in recorded order. The clock is the replayer's own and pace acks come from the live loops:
-    patterns never add those. Refuses a pattern that is no key expression or names no key."""
+    in recorded order. The clock is the replayer's own, pace acks come from the live loops and
+    `sim/mission` told the recorded run's participants how its simulator paced (whether to ack
+    their inputs), not how this replay does: patterns never add those. Refuses a pattern that is
+    no key expression or names no key."""
     present = sorted({s.key for s in samples})
     chosen: set[str] = set()
     for pattern in patterns:
@@ -59,9 +61,9 @@ def choose(samples: Sequence[bag.Sample], patterns: Sequence[str], namespace: st
         except (zenoh.ZError, ValueError):
             raise Refused(f"--keys: {pattern!r} is not a relative key expression such as robot1/odom or */scan") from None
         hits = {k for k in present if expr.includes(zenoh.KeyExpr(keys.absolute(k, namespace)))}
-        hits = {k for k in hits if k != keys.CLOCK and not k.startswith("pace/")}
+        hits = {k for k in hits if k not in (keys.CLOCK, keys.SIM_MISSION) and not k.startswith("pace/")}
         if not hits:
-            raise Refused(f"--keys: {pattern!r} names no key of the bag besides the clock and pace acks; "
+            raise Refused(f"--keys: {pattern!r} names no key of the bag besides the clock, sim/mission and pace acks; "
                           f"its keys: {', '.join(present)}")  # fmt: skip
         chosen |= hits
     return [s for s in samples if s.key in chosen or s.key == keys.CLOCK]

@@ -212,7 +212,8 @@ class Publisher:
         self.bus.publish(
             keys.SIM_MISSION,
             MissionInfo(
-                stamp=self.sim.time, robots=s.robots, seed=s.seed, duration=s.duration, obstacles=s.obstacles, camera=s.camera
+                stamp=self.sim.time, robots=s.robots, seed=s.seed, duration=s.duration, obstacles=s.obstacles, camera=s.camera,
+                input_acks=s.lag == 0.0,  # only the exact lock step waits for them (see `barrier`)
             ),
         )
 

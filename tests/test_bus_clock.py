@@ -13,7 +13,7 @@ from bus_schema import keys
 from bus_schema.bus import Bus
 from bus_schema.clock import MAX_CLOCK_RATE, MAX_CLOCK_STEP, Clock, implausible_jump
 from bus_schema.messages import Clock as ClockMsg
-from bus_schema.messages import PaceAck
+from bus_schema.messages import MissionInfo, PaceAck
 
 
 async def until(predicate: Callable[[], bool], timeout: float = 10.0) -> None:
@@ -115,6 +115,30 @@ class TestPacing:
             await tick(bus2, clock, stamp)
         await asyncio.wait_for(task, 5)
         assert seen == [0.0, 0.3, 0.5, 0.8, 1.0]
+
+
+    async def test_an_input_driven_clock_acks_only_while_the_simulator_waits_for_it(self, bus: Bus, bus2: Bus) -> None:
+        """The pose service's acks: one per newer handled input until the simulator says its clock
+        does not wait for them (the default lag), none then, and again once it does (lock step)."""
+        acks = bus2.reliable(keys.ALL_PACE, PaceAck)
+        pose = Clock(bus, participant="pose-robot1", input_driven=True)
+        await settle()
+
+        def mission(input_acks: bool) -> MissionInfo:
+            return MissionInfo(stamp=0.0, robots=1, seed=0, duration=10.0, obstacles=True, camera="fast", input_acks=input_acks)
+
+        pose.handled(0.02)
+        assert (await acks.recv(10)).msg.awaiting == pytest.approx(0.02, abs=1e-5)
+        bus2.publish(keys.SIM_MISSION, mission(False))
+        await until(lambda: not pose.input_acks)
+        pose.handled(0.04)
+        pose.handled(0.06)
+        bus2.publish(keys.SIM_MISSION, mission(True))
+        await until(lambda: pose.input_acks)
+        pose.handled(0.08)
+        assert (await acks.recv(10)).msg.awaiting == pytest.approx(0.08, abs=1e-5)
+        await settle()
+        assert len(acks) == 0  # nothing for 0.04 and 0.06
 
 
 class TestForgedSamples:
