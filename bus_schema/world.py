@@ -24,7 +24,9 @@ OBSTACLE_HEIGHT = 0.5  # [m]
 
 HOME_X = (-4.0, -3.0)  # home zone, strict inequalities [m]
 HOME_Y = (-3.0, 3.0)  # [m]
-HOME_GOAL_X = -3.5  # the report's central line across the home zone [m]
+# The report's home goal x: the zone's central line (the fleet strategy aims elsewhere, at
+# services.controller.fleet_plan.HOME_GOAL_X).
+HOME_CENTRE_X = (HOME_X[0] + HOME_X[1]) / 2  # -3.5 [m]
 
 # --- items -------------------------------------------------------------------------------
 
@@ -38,6 +40,12 @@ CLUSTER_RADIUS = 0.5  # [m]
 CLUSTER_MIN_SEPARATION = 1.0  # between cluster centres [m]
 ITEM_MIN_SEPARATION = 0.3  # between items of one cluster [m]
 ITEMS_PER_CLUSTER = (3, 5)  # inclusive range
+# Cluster centres are integer grid points: x and y drawn from these inclusive ranges (x per colour,
+# keyed by the colour strings), never on an obstacle's cell. The simulator places clusters with them
+# and the world model predicts respawns with them, so both read them here.
+CLUSTER_CENTRE_X: dict[str, tuple[int, int]] = {"RED": (-2, -1), "GREEN": (-1, 1), "BLUE": (1, 2)}
+CLUSTER_CENTRE_Y = (-2, 2)
+CLUSTER_OBSTACLE_CELLS = frozenset({(1, 1), (1, -1), (-1, 1), (-1, -1)})
 
 # --- robot (TurtleBot3 Waffle Pi) --------------------------------------------------------
 
@@ -74,6 +82,16 @@ def robot_ids(count: int) -> list[str]:
     if not 1 <= count <= MAX_ROBOTS:
         raise ValueError(f"robot count must be 1..{MAX_ROBOTS}, got {count}")
     return [f"robot{i + 1}" for i in range(count)]
+
+
+def fleet_problem(robots: int, robot: str | None = None) -> str | None:
+    """Why `robots` is not a fleet size, or `robot` (when given) not one of its ids, worded for the
+    --robots / --robot flags every robot-scoped service takes; None when both are fine."""
+    if not 1 <= robots <= MAX_ROBOTS:
+        return f"--robots must be 1..{MAX_ROBOTS}, got {robots}"
+    if robot is not None and robot not in robot_ids(robots):
+        return f"--robot must be one of {', '.join(robot_ids(robots))} for a fleet of {robots}, got {robot!r}"
+    return None
 
 
 def start_pose(robot_id: str, count: int) -> tuple[float, float, float]:

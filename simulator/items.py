@@ -16,9 +16,6 @@ from bus_schema import world
 from bus_schema.messages import ITEM_VALUES, Colour
 
 COLOUR_ORDER = (Colour.RED, Colour.GREEN, Colour.BLUE)
-CENTRE_X_RANGE: dict[Colour, tuple[int, int]] = {Colour.RED: (-2, -1), Colour.GREEN: (-1, 1), Colour.BLUE: (1, 2)}
-CENTRE_Y_RANGE = (-2, 2)
-OBSTACLE_CELLS = frozenset({(1, 1), (1, -1), (-1, 1), (-1, -1)})
 PLACEMENT_ATTEMPTS = 1000  # item spots tried before the most separated candidate is taken
 
 
@@ -78,9 +75,9 @@ def generate_centres(rng: random.Random) -> list[Cluster]:
     for colour in COLOUR_ORDER:
         for _ in range(world.CLUSTERS_PER_COLOUR):
             while True:
-                y = rng.randint(*CENTRE_Y_RANGE)
-                x = rng.randint(*CENTRE_X_RANGE[colour])
-                if (x, y) in OBSTACLE_CELLS:
+                y = rng.randint(*world.CLUSTER_CENTRE_Y)
+                x = rng.randint(*world.CLUSTER_CENTRE_X[colour])
+                if (x, y) in world.CLUSTER_OBSTACLE_CELLS:
                     continue
                 if any(math.hypot(x - c.x, y - c.y) < world.CLUSTER_MIN_SEPARATION for c in clusters):
                     continue

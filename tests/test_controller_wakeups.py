@@ -120,7 +120,7 @@ async def run_scenario(bus: Bus, world_bus: Bus, wake_period: float, sim_seconds
     states: list[FsmState] = []
     sub = world_bus.latest(keys.state(ROBOT), FsmState)
     sub.on_update.append(lambda env: states.append(env.msg))
-    settings = ControllerSettings(robot=ROBOT, query_timeout=2.0, goal_timeout=2.0, wake_period=wake_period)
+    settings = ControllerSettings(robot=ROBOT, strategy="seed", query_timeout=2.0, goal_timeout=2.0, wake_period=wake_period)
     controller = Controller(bus, settings)
     await settle()
     stop = asyncio.Event()

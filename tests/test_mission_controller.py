@@ -77,7 +77,7 @@ async def run_controller(bus: Bus, world_: World, sim_seconds: float) -> list[Fs
     states: list[FsmState] = []
     bus_sub = world_.bus.latest(keys.state(ROBOT), FsmState)
     bus_sub.on_update.append(lambda env: states.append(env.msg))
-    controller = Controller(bus, ControllerSettings(robot=ROBOT, query_timeout=0.3, goal_timeout=1.0))
+    controller = Controller(bus, ControllerSettings(robot=ROBOT, strategy="seed", query_timeout=0.3, goal_timeout=1.0))
     await settle()
     stop = asyncio.Event()
     task = asyncio.create_task(controller.run(stop))

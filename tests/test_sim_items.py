@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from bus_schema import world
 from bus_schema.messages import Colour
-from simulator.items import COLOUR_ORDER, OBSTACLE_CELLS, ItemRules, generate_layout
+from simulator.items import COLOUR_ORDER, ItemRules, generate_layout
 
 seeds = st.integers(min_value=0, max_value=2**31 - 1)
 
@@ -42,7 +42,7 @@ class TestLayout:
             assert c.x == int(c.x) and c.y == int(c.y)
             assert ranges[c.colour][0] <= c.x <= ranges[c.colour][1]
             assert -2 <= c.y <= 2
-            assert (int(c.x), int(c.y)) not in OBSTACLE_CELLS
+            assert (int(c.x), int(c.y)) not in world.CLUSTER_OBSTACLE_CELLS
         for a in clusters:
             for b in clusters:
                 if a is not b:

@@ -1,4 +1,4 @@
-"""`python -m services.controller --robot robotN --robots N --strategy seed`: one robot's controller."""
+"""`python -m services.controller --robot robotN --robots N [--strategy fleet]`: one robot's controller."""
 
 from __future__ import annotations
 
@@ -22,7 +22,8 @@ def parse_args(argv: list[str] | None) -> tuple[ControllerSettings, ZenohSetting
     parser = argparse.ArgumentParser(prog="python -m services.controller", description=__doc__)
     parser.add_argument("--robot", required=True, help="robot id, robot1 .. robot3 (or only --list-strategies)")
     parser.add_argument("--robots", type=int, default=1, help="fleet size (1..3)")
-    parser.add_argument("--strategy", default="seed", help=f"decision logic: {', '.join(available_strategies())}")
+    parser.add_argument("--strategy", default=ControllerSettings.strategy,
+                        help=f"decision logic: {', '.join(available_strategies())} (default %(default)s, as auro up)")
     parser.add_argument("--return-time", type=float, default=None, help="sim time after which robots go home [s] "
                         "(default: the params file's, else 300)")  # fmt: skip
     parser.add_argument("--nav-timeout", type=float, default=None, help="cancel a navigation goal after [s] "
@@ -30,11 +31,8 @@ def parse_args(argv: list[str] | None) -> tuple[ControllerSettings, ZenohSetting
     add_params_arg(parser)
     add_zenoh_args(parser)
     args = parser.parse_args(argv)
-    if not 1 <= args.robots <= world.MAX_ROBOTS:
-        parser.error(f"--robots must be 1..{world.MAX_ROBOTS}, got {args.robots}")
-    if args.robot not in world.robot_ids(args.robots):
-        fleet = ", ".join(world.robot_ids(args.robots))
-        parser.error(f"--robot must be one of {fleet} for a fleet of {args.robots}, got {args.robot!r}")
+    if problem := world.fleet_problem(args.robots, args.robot):
+        parser.error(problem)
     if args.strategy not in available_strategies():
         parser.error(f"--strategy must be one of {', '.join(available_strategies())}, got {args.strategy!r}")
     if args.return_time is not None and not (math.isfinite(args.return_time) and args.return_time >= 0):

@@ -38,4 +38,4 @@ def home_goal(y: float, margin: float = world.PLANNING_RADIUS + 0.08) -> tuple[f
     the zone and `margin` [m] off the side walls."""
     low = max(world.HOME_Y[0], world.INTERIOR_Y[0]) + margin
     high = min(world.HOME_Y[1], world.INTERIOR_Y[1]) - margin
-    return world.HOME_GOAL_X, min(max(y, low), high)
+    return world.HOME_CENTRE_X, min(max(y, low), high)

@@ -132,7 +132,7 @@ class ControllerSettings:
 
     robot: str
     robots: int = 1
-    strategy: str = "seed"
+    strategy: str = "fleet"  # as `auro up`
     return_time: float = 300.0
     nav_timeout: float = 30.0
     period: float = 0.01

@@ -3,31 +3,14 @@
 from __future__ import annotations
 
 import argparse
-import asyncio
-import logging
 import math
 import sys
 
-from bus_schema import keys, world
-from bus_schema.bus import Bus
-from bus_schema.messages import ItemAssessmentReply, ItemAssessmentRequest
+from bus_schema import world
 from bus_schema.runtime import run, setup_logging
 from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_from_args
-from services.item_assessment.assess import Camera, assess
-
-PROCESS = "item_assessment"
-log = logging.getLogger("auro.item_assessment")
-
-
-async def serve(bus: Bus, camera: Camera, stop: asyncio.Event) -> None:
-    """Answer ItemAssessmentRequest queries until `stop` is set."""
-
-    def handle(request: ItemAssessmentRequest) -> ItemAssessmentReply:
-        return assess(request, camera)
-
-    bus.serve(keys.SVC_ITEM_ASSESSMENT, ItemAssessmentRequest, handle)
-    log.info("serving %s (f=%.1f px, item diameter %.3f m)", keys.SVC_ITEM_ASSESSMENT, camera.focal_length, camera.item_diameter)
-    await stop.wait()
+from services.item_assessment import service
+from services.item_assessment.assess import Camera
 
 
 def parse_args(argv: list[str] | None) -> tuple[Camera, ZenohSettings]:
@@ -49,8 +32,8 @@ def parse_args(argv: list[str] | None) -> tuple[Camera, ZenohSettings]:
 
 def main(argv: list[str] | None = None) -> int:
     camera, settings = parse_args(argv)
-    setup_logging(PROCESS)
-    return run(settings, PROCESS, lambda bus, stop: serve(bus, camera, stop))
+    setup_logging(service.PROCESS)
+    return run(settings, service.PROCESS, lambda bus, stop: service.run(bus, camera, stop))
 
 
 if __name__ == "__main__":

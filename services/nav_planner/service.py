@@ -14,7 +14,6 @@ starts or restarts during a stop learns it from the simulator and holds too.
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import logging
 import math
@@ -42,9 +41,7 @@ from bus_schema.messages import (
     RobotPose,
     Twist,
 )
-from bus_schema.params import ParamsError, ParamServer, add_params_arg, load_section, serving
-from bus_schema.runtime import run, setup_logging
-from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_from_args
+from bus_schema.params import ParamServer
 from services.nav.costmap import Costmap
 from services.nav.geometry import Pose2, compose, inverse, wrap
 from services.nav.navigator import GoalSpec, Navigator, StatusEvent, StepResult
@@ -323,7 +320,8 @@ class NavPlannerService:
         self._ticked(now)
 
 
-async def run_nav_planner(bus: Bus, settings: NavSettings, stop: asyncio.Event) -> None:
+async def run(bus: Bus, settings: NavSettings, stop: asyncio.Event) -> None:
+    """Serve NavigateToPose for `settings.robot` and drive it every control period until `stop` is set."""
     clock = Clock(bus, participant=f"nav_planner-{settings.robot}")
     service = NavPlannerService(bus, settings, clock)
     inbox = service.inbox
@@ -341,35 +339,3 @@ async def run_nav_planner(bus: Bus, settings: NavSettings, stop: asyncio.Event) 
             break
         inbox.drain()
         service.tick(now)
-
-
-def parse_args(argv: list[str] | None) -> tuple[NavSettings, ZenohSettings]:
-    parser = argparse.ArgumentParser(prog="python -m services.nav_planner", description=__doc__)
-    parser.add_argument("--robot", required=True, help="robot id, robot1 .. robot3")
-    parser.add_argument("--robots", type=int, default=1, help="fleet size (1..3)")
-    parser.add_argument("--no-obstacles", action="store_true", help="plan on the map without the four obstacles")
-    add_params_arg(parser)
-    add_zenoh_args(parser)
-    args = parser.parse_args(argv)
-    if not 1 <= args.robots <= world.MAX_ROBOTS:
-        parser.error(f"--robots must be 1..{world.MAX_ROBOTS}, got {args.robots}")
-    if args.robot not in world.robot_ids(args.robots):
-        fleet = ", ".join(world.robot_ids(args.robots))
-        parser.error(f"--robot must be one of {fleet} for a fleet of {args.robots}, got {args.robot!r}")
-    try:
-        zsettings = settings_from_args(args)
-    except ValueError as exc:
-        parser.error(str(exc))
-    try:
-        section = load_section(args.params, nav_params.SECTION, nav_params.Section)
-    except ParamsError as exc:
-        parser.error(f"--params {exc}")
-    params = ParamServer(nav_params.SECTION, section)
-    return NavSettings(args.robot, args.robots, not args.no_obstacles, params), zsettings
-
-
-def main(argv: list[str] | None = None) -> int:
-    settings, zsettings = parse_args(argv)
-    setup_logging("nav_planner", settings.robot)
-    process = f"nav_planner-{settings.robot}"
-    return run(zsettings, process, serving(settings.params, process, lambda bus, stop: run_nav_planner(bus, settings, stop)))

@@ -8,7 +8,6 @@ the start pose composed with the (continuous) odometry and re-converges on the n
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import logging
 import math
@@ -21,9 +20,7 @@ from bus_schema import keys, world
 from bus_schema.bus import Bus, Envelope
 from bus_schema.clock import Clock, grid_after
 from bus_schema.messages import LaserScan, Odometry, RobotPose
-from bus_schema.params import ParamsError, ParamServer, add_params_arg, load_section, serving
-from bus_schema.runtime import run, setup_logging
-from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_from_args
+from bus_schema.params import ParamServer
 from services.nav.geometry import Pose2, wrap
 from services.nav.localiser import Localiser
 from services.nav.odom_buffer import OdomBuffer
@@ -114,7 +111,8 @@ class PoseService:
             log.warning("scan at %.2f s not matched (%s); %d refused so far", scan.stamp, result.reason, self.localiser.rejected)
 
 
-async def run_pose(bus: Bus, settings: PoseSettings, stop: asyncio.Event) -> None:
+async def run(bus: Bus, settings: PoseSettings, stop: asyncio.Event) -> None:
+    """Publish the pose of `settings.robot` until `stop` is set."""
     # The pose is event-driven, and on the navigation's critical path: as an input-driven paced
     # participant it acks each odometry once its pose is out, and the simulator publishes no
     # clock stamp past that, so a loop woken at t finds the pose of t (and a CPU-starved pose
@@ -127,52 +125,3 @@ async def run_pose(bus: Bus, settings: PoseSettings, stop: asyncio.Event) -> Non
     log.info("pose service up: map -> odom starts at (%.2f, %.2f, %.2f); scan matching %s", x, y, yaw,
              "on" if settings.localise else "off")  # fmt: skip
     await stop.wait()
-
-
-def _parse_pose(text: str) -> Pose2:
-    parts = [float(v) for v in text.split(",")]
-    if len(parts) != 3 or not all(math.isfinite(v) for v in parts):
-        raise ValueError(text)
-    return parts[0], parts[1], parts[2]
-
-
-def parse_args(argv: list[str] | None) -> tuple[PoseSettings, ZenohSettings]:
-    parser = argparse.ArgumentParser(prog="python -m services.pose", description=__doc__)
-    parser.add_argument("--robot", required=True, help="robot id, robot1 .. robot3")
-    parser.add_argument("--robots", type=int, default=1, help="fleet size (1..3), for the start pose")
-    parser.add_argument("--initial-pose", help="map-frame start pose x,y,yaw [m, m, rad]; default: the fleet's start pose")
-    parser.add_argument("--no-obstacles", action="store_true", help="localise on the map without the four obstacles")
-    parser.add_argument("--no-localise", action="store_true", help="odometry only (no scan matching)")
-    add_params_arg(parser)
-    add_zenoh_args(parser)
-    args = parser.parse_args(argv)
-    if not 1 <= args.robots <= world.MAX_ROBOTS:
-        parser.error(f"--robots must be 1..{world.MAX_ROBOTS}, got {args.robots}")
-    if args.robot not in world.robot_ids(args.robots):
-        fleet = ", ".join(world.robot_ids(args.robots))
-        parser.error(f"--robot must be one of {fleet} for a fleet of {args.robots}, got {args.robot!r}")
-    if args.initial_pose is None:
-        initial = world.start_pose(args.robot, args.robots)
-    else:
-        try:
-            initial = _parse_pose(args.initial_pose)
-        except ValueError:
-            parser.error(f"--initial-pose must be three finite numbers x,y,yaw, got {args.initial_pose!r}")
-        if not world.occupancy_grid(not args.no_obstacles).is_free(initial[0], initial[1]):
-            parser.error(f"--initial-pose ({initial[0]}, {initial[1]}) is not a free cell of the map")
-    try:
-        zsettings = settings_from_args(args)
-    except ValueError as exc:
-        parser.error(str(exc))
-    try:
-        params = ParamServer(pose_params.SECTION, load_section(args.params, pose_params.SECTION, pose_params.Section))
-    except ParamsError as exc:
-        parser.error(f"--params {exc}")
-    return PoseSettings(args.robot, args.robots, initial, not args.no_obstacles, not args.no_localise, params), zsettings
-
-
-def main(argv: list[str] | None = None) -> int:
-    settings, zsettings = parse_args(argv)
-    setup_logging("pose", settings.robot)
-    process = f"pose-{settings.robot}"
-    return run(zsettings, process, serving(settings.params, process, lambda bus, stop: run_pose(bus, settings, stop)))

@@ -39,23 +39,18 @@ from services.world_model.camera import Measurement, Occlusion
 
 F64 = npt.NDArray[np.float64]
 
-# Cluster centres are integer grid points (DESIGN section 2) whose x range depends on the colour.
-CENTRE_X: dict[Colour, tuple[int, int]] = {Colour.RED: (-2, -1), Colour.GREEN: (-1, 1), Colour.BLUE: (1, 2)}
-CENTRE_Y = (-2, 2)
-OBSTACLE_CELLS = frozenset({(1, 1), (1, -1), (-1, 1), (-1, -1)})
-
-
 MEMBER_RADIUS = 0.55  # an item lies within 0.5 m of its cluster centre; plus the estimate error [m]
 
 
 def nearest_centre(colour: Colour | None, x: float, y: float) -> tuple[float, float]:
     """The valid cluster centre nearest (x, y) [m] for an item seeded with `colour` (any colour's
     range when None)."""
-    xs = range(-2, 3) if colour is None else range(CENTRE_X[colour][0], CENTRE_X[colour][1] + 1)
+    ranges = world.CLUSTER_CENTRE_X.values() if colour is None else [world.CLUSTER_CENTRE_X[colour]]
+    xs = range(min(low for low, _ in ranges), max(high for _, high in ranges) + 1)
     best, best_d = (0.0, 0.0), math.inf
     for cx in xs:
-        for cy in range(CENTRE_Y[0], CENTRE_Y[1] + 1):
-            if (cx, cy) in OBSTACLE_CELLS:
+        for cy in range(world.CLUSTER_CENTRE_Y[0], world.CLUSTER_CENTRE_Y[1] + 1):
+            if (cx, cy) in world.CLUSTER_OBSTACLE_CELLS:
                 continue
             d = math.hypot(x - cx, y - cy)
             if d < best_d:
