@@ -9,13 +9,9 @@ import random
 from dataclasses import dataclass
 
 from bus_schema import world
+from bus_schema.angles import wrap
 
 Pose = tuple[float, float, float]  # x [m], y [m], yaw [rad]
-
-
-def wrap(angle: float) -> float:
-    """Angle in [-pi, pi) [rad]."""
-    return (angle + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def clamp_command(linear: float, angular: float) -> tuple[float, float]:

@@ -19,7 +19,7 @@ from bus_schema.messages import (
     RandomGoalReply,
     RobotPose,
 )
-from services.controller.geometry import focal_length, home_goal, item_map_position, normalise_angle
+from services.controller.geometry import focal_length, home_goal, item_map_position
 from services.controller.seed import FALLBACK_WAYPOINTS, SeedStrategy, State
 from services.controller.strategy import (
     Action,
@@ -89,13 +89,6 @@ class TestGeometry:
     def test_focal_length(self) -> None:
         """f = 320 / tan(FOV / 2)."""
         assert focal_length() == pytest.approx(world.FOCAL_LENGTH)
-
-    def test_normalise_into_half_open_interval(self) -> None:
-        """Angles normalise into (-pi, pi]."""
-        assert normalise_angle(math.pi) == pytest.approx(math.pi)
-        assert normalise_angle(-math.pi) == pytest.approx(math.pi)
-        assert normalise_angle(3 * math.pi / 2) == pytest.approx(-math.pi / 2)
-        assert normalise_angle(0.1 - 4 * math.pi) == pytest.approx(0.1)
 
     def test_item_position_ahead_and_to_the_left(self) -> None:
         """An item in the image centre lies straight ahead; one left of centre lies to the left."""

@@ -2,7 +2,7 @@
 image column and the assessed distance.
 
 f = w / (2 tan(FOV / 2)); the item's bearing is atan2(x, f) (x positive left of centre) plus the
-robot's yaw, normalised to (-pi, pi]; the position is pose + r (cos, sin) (Cartesian conversion).
+robot's yaw, wrapped into [-pi, pi) (`bus_schema.angles`); the position is pose + r (cos, sin) (Cartesian conversion).
 """
 
 from __future__ import annotations
@@ -10,17 +10,12 @@ from __future__ import annotations
 import math
 
 from bus_schema import world
+from bus_schema.angles import wrap
 
 
 def focal_length(image_width: int = world.CAMERA_WIDTH, hfov: float = world.CAMERA_HFOV) -> float:
     """Pinhole focal length [px] of a camera `image_width` [px] wide with horizontal FOV `hfov` [rad]."""
     return (image_width / 2) / math.tan(hfov / 2)
-
-
-def normalise_angle(angle: float) -> float:
-    """The same angle [rad] in (-pi, pi]."""
-    wrapped = math.remainder(angle, 2 * math.pi)
-    return math.pi if wrapped == -math.pi else wrapped
 
 
 def item_map_position(
@@ -29,8 +24,9 @@ def item_map_position(
     """Map position (x [m], y [m]) and map bearing [rad] of an item seen `item_x_px` left of the
     image centre at `distance` [m], from a robot at (x, y, yaw)."""
     f = focal_length() if f is None else f
-    theta = normalise_angle(math.atan2(item_x_px, f) + yaw)
-    return x + distance * math.cos(theta), y + distance * math.sin(theta), theta
+    # cos and sin need no wrapped angle, and wrapping first would round it (bus_schema.angles).
+    bearing = math.atan2(item_x_px, f) + yaw
+    return x + distance * math.cos(bearing), y + distance * math.sin(bearing), wrap(bearing)
 
 
 def home_goal(y: float, margin: float = world.PLANNING_RADIUS + 0.08) -> tuple[float, float]:

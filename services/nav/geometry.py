@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import math
 
+from bus_schema.angles import wrap
+
+# wrap is re-exported: the nav stack imports it with the pose helpers.
+__all__ = ["Pose2", "between", "compose", "interpolate", "inverse", "wrap"]
+
 Pose2 = tuple[float, float, float]
-
-
-def wrap(angle: float) -> float:
-    """Angle [rad] wrapped into [-pi, pi)."""
-    return (angle + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def compose(a: Pose2, b: Pose2) -> Pose2:

@@ -22,6 +22,7 @@ import numpy.typing as npt
 from scipy import ndimage
 
 from bus_schema import world
+from bus_schema.angles import wrap
 
 # A robot this close [m] to a wall counts as "at" it for the choice of directions.
 WALL_BAND = 1.5
@@ -74,12 +75,6 @@ def direction_range(x: float, y: float) -> tuple[float, float]:
     if near_low_y:  # south wall: the northern half-plane
         return (0.0, pi)
     return (-pi, pi)
-
-
-def normalise_angle(angle: float) -> float:
-    """The same angle in (-pi, pi]."""
-    wrapped = math.remainder(angle, 2 * math.pi)
-    return math.pi if wrapped == -math.pi else wrapped
 
 
 @dataclass
@@ -145,7 +140,7 @@ class RandomGoalGenerator:
     def _sample(self, rng: random.Random, x: float, y: float, low: float, high: float) -> tuple[float, float, float]:
         theta = rng.uniform(low, high)
         r = rng.uniform(self.params.min_distance, self.params.max_distance)
-        return x + r * math.cos(theta), y + r * math.sin(theta), normalise_angle(theta)
+        return x + r * math.cos(theta), y + r * math.sin(theta), wrap(theta)
 
     def goal(self, x: float, y: float, requester: str | None = None) -> tuple[float, float, float]:
         """A goal (x [m], y [m], yaw [rad]) from the robot at map position (x, y), drawn from
@@ -166,5 +161,5 @@ class RandomGoalGenerator:
         assert first is not None
         self.fallbacks += 1
         near = self.safe_map.nearest_safe(first[0], first[1]) or (-0.5, 0.0)
-        yaw = normalise_angle(math.atan2(near[1] - y, near[0] - x)) if (near[0], near[1]) != (x, y) else first[2]
+        yaw = wrap(math.atan2(near[1] - y, near[0] - x)) if (near[0], near[1]) != (x, y) else first[2]
         return near[0], near[1], yaw
