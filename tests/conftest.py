@@ -7,6 +7,7 @@ see each other's traffic.
 from __future__ import annotations
 
 import asyncio
+import io
 import os
 import signal
 import socket
@@ -54,7 +55,9 @@ def start_router(port: int) -> subprocess.Popen[bytes]:
 
 
 def stop_group(proc: subprocess.Popen[bytes], timeout: float = 10.0) -> int:
-    """SIGTERM the process group, then SIGKILL after `timeout`; returns the exit code."""
+    """SIGTERM the process group, then SIGKILL after `timeout`; returns the exit code. The ended
+    process's pipes are closed (pytest turns the ResourceWarning of an unclosed one into an error)
+    and what they held stays readable as `proc.stdout` / `proc.stderr`."""
     if proc.poll() is None:
         os.killpg(proc.pid, signal.SIGTERM)
         try:
@@ -62,6 +65,16 @@ def stop_group(proc: subprocess.Popen[bytes], timeout: float = 10.0) -> int:
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
+    for name in ("stdout", "stderr"):
+        pipe = getattr(proc, name)
+        if pipe is not None and not pipe.closed and not isinstance(pipe, io.BytesIO):  # BytesIO: stopped before
+            os.set_blocking(pipe.fileno(), False)  # a grandchild may still hold the pipe open
+            try:
+                data = pipe.read() or b""
+            except BlockingIOError:
+                data = b""
+            pipe.close()
+            setattr(proc, name, io.BytesIO(data))
     return proc.returncode
 
 

@@ -72,12 +72,12 @@ class TestCommandLine:
 
 @pytest.fixture
 def composed(proc_env: dict[str, str], tmp_path: Path) -> Iterator[subprocess.Popen[bytes]]:
-    log = (tmp_path / "compose.log").open("wb")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "deploy.compose", "grp", "--", "services.item_assessment",
-         "--", "services.random_goal", "--seed", "1"],
-        cwd=ROOT, env=proc_env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
-    )  # fmt: skip
+    with (tmp_path / "compose.log").open("wb") as log:  # the child has its own copy of the descriptor
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "deploy.compose", "grp", "--", "services.item_assessment",
+             "--", "services.random_goal", "--seed", "1"],
+            cwd=ROOT, env=proc_env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+        )  # fmt: skip
     yield proc
     stop_group(proc)
     log.close()

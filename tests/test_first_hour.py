@@ -145,7 +145,8 @@ class TestBrokenPipe:
         proc = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
         assert proc.stdout is not None and proc.stderr is not None
         proc.stdout.close()  # before the command has written anything: its first write fails
-        err = proc.stderr.read().decode()
+        with proc.stderr:
+            err = proc.stderr.read().decode()
         assert proc.wait(timeout=60) == 0, err
         assert "Traceback" not in err and "BrokenPipeError" not in err
         assert (tmp_path / "map" / "map.yaml").is_file()

@@ -128,6 +128,8 @@ class TestRecorderProcess:
         finally:
             proc.send_signal(signal.SIGKILL) if proc.poll() is None else None
             proc.wait(10)
+            if proc.stderr is not None:
+                proc.stderr.close()  # the killed process's pipe (an unclosed one is a ResourceWarning, an error here)
         await alive.wait_for(lambda t: keys.alive("recorder") not in t, timeout=20)
 
         proc = start_recorder(tmp_path, proc_env)

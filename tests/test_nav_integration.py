@@ -59,8 +59,8 @@ POSE_ERROR = 0.05  # [m] the pose service's bound: goals are reached as the pose
 
 def spawn(args: list[str], env: dict[str, str], log: Path) -> subprocess.Popen[bytes]:
     """Start `python -m args` in its own process group, output to `log`."""
-    out = log.open("wb")
-    return subprocess.Popen([sys.executable, "-m", *args], cwd=ROOT, env=env, start_new_session=True, stdout=out, stderr=out)
+    with log.open("wb") as out:  # the child has its own copy of the descriptor
+        return subprocess.Popen([sys.executable, "-m", *args], cwd=ROOT, env=env, start_new_session=True, stdout=out, stderr=out)
 
 
 class Stack:

@@ -48,9 +48,9 @@ def secure(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Topology,
 def start(config: Path, endpoint: str, namespace: str, log: Path) -> subprocess.Popen[bytes]:
     env = dict(os.environ, AURO_ZENOH_CONFIG=str(config), AURO_ZENOH_CONNECT=endpoint, AURO_NAMESPACE=namespace,
                PYTHONUNBUFFERED="1")  # fmt: skip
-    out = log.open("wb")
-    return subprocess.Popen([sys.executable, "-m", f"services.{SERVICE}"], cwd=ROOT, env=env, stdout=out, stderr=out,
-                            start_new_session=True)  # fmt: skip
+    with log.open("wb") as out:  # the child has its own copy of the descriptor
+        return subprocess.Popen([sys.executable, "-m", f"services.{SERVICE}"], cwd=ROOT, env=env, stdout=out, stderr=out,
+                                start_new_session=True)  # fmt: skip
 
 
 def wait_line(proc: subprocess.Popen[bytes], log: Path, text: str, timeout: float = BOUND) -> str:
