@@ -673,7 +673,7 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument("--duration", type=a.positive_seconds, default=60.0, help="mission length [sim s] (default %(default)g)")
     p.add_argument("--seed", type=int, default=0, help="item placement seed (default %(default)s)")
     p.add_argument("--camera", choices=a.CAMERAS, default="fast", help="camera mode (default %(default)s)")
-    p.add_argument("--strategy", default="fleet", help="controller strategy (default %(default)s)")
+    p.add_argument("--strategy", default=launch.DEFAULT_STRATEGY, help="controller strategy (default %(default)s, as auro up)")
     p.add_argument("--speed", type=a.speed, default="max", help="target real-time factor, or max (default %(default)s)")
     p.add_argument(
         "--up-args",

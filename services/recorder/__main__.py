@@ -5,37 +5,14 @@ the web viewer's page on 127.0.0.1:W (what `auro up --view` passes)."""
 from __future__ import annotations
 
 import argparse
-import asyncio
-import contextlib
-import logging
 import sys
 from pathlib import Path
 
 from bus_schema import world
-from bus_schema.bus import Bus
 from bus_schema.runtime import run, setup_logging
 from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_from_args
-from services.recorder.recorder import Recorder, RecorderSettings
-
-PROCESS = "recorder"
-DRAIN_PERIOD = 0.05  # [wall s] between drains of the recorder's inbox
-log = logging.getLogger("auro.recorder")
-
-
-async def record(bus: Bus, settings: RecorderSettings, stop: asyncio.Event) -> None:
-    """Record until `stop` is set (or the runtime cancels us), then flush and close the file."""
-    recorder = Recorder(bus, settings)
-    try:
-        recorder.start()
-        log.info("recording to %s", recorder.path)
-        while not stop.is_set():
-            recorder.inbox.drain()
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(stop.wait(), DRAIN_PERIOD)
-    finally:
-        recorder.inbox.drain()
-        recorder.close()
-        log.info("closed %s (%s)", recorder.path, ", ".join(f"{k}: {v}" for k, v in sorted(recorder.logged.items())))
+from services.recorder import service
+from services.recorder.recorder import RecorderSettings
 
 
 def _port(text: str) -> int:
@@ -62,8 +39,8 @@ def parse_args(argv: list[str] | None) -> tuple[RecorderSettings, ZenohSettings]
         parser.error(f"--web-port {args.web_port} and --grpc-port {args.grpc_port} must differ")
     if args.out.exists() and not args.out.is_dir():
         parser.error(f"--out {args.out} exists and is not a directory")
-    if not 1 <= args.robots <= world.MAX_ROBOTS:
-        parser.error(f"--robots must be 1..{world.MAX_ROBOTS}, got {args.robots}")
+    if problem := world.fleet_problem(args.robots):
+        parser.error(problem)
     try:
         zsettings = settings_from_args(args)
     except ValueError as exc:
@@ -73,8 +50,8 @@ def parse_args(argv: list[str] | None) -> tuple[RecorderSettings, ZenohSettings]
 
 def main(argv: list[str] | None = None) -> int:
     settings, zsettings = parse_args(argv)
-    setup_logging(PROCESS)
-    return run(zsettings, PROCESS, lambda bus, stop: record(bus, settings, stop))
+    setup_logging(service.PROCESS)
+    return run(zsettings, service.PROCESS, lambda bus, stop: service.run(bus, settings, stop))
 
 
 if __name__ == "__main__":
