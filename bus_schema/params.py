@@ -10,6 +10,7 @@ may change while it runs (`ParamServer.set` refuses the others). This module kno
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import os
 import typing
@@ -195,6 +196,15 @@ def load_section(path: Path | None, section: str, model: type[M]) -> M:
     if path is None:
         return model()
     return validate_section(model, read_file(path).get(section), section)
+
+
+def section_or_refuse(parser: argparse.ArgumentParser, path: Path | None, section: str, model: type[M]) -> M:
+    """`load_section` for a service's `parse_args`: a bad file or section is refused by the
+    argparse `parser` (exit 2, the message names the key)."""
+    try:
+        return load_section(path, section, model)
+    except ParamsError as exc:
+        parser.error(f"--params {exc}")
 
 
 PARAMS_ENV = "AURO_PARAMS"  # `auro up` points every process at OUT/params.yaml through it

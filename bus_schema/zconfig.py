@@ -120,6 +120,15 @@ def settings_from_args(args: argparse.Namespace, env: Mapping[str, str] | None =
     )
 
 
+def settings_or_refuse(parser: argparse.ArgumentParser, args: argparse.Namespace) -> ZenohSettings:
+    """`settings_from_args` for a command's `parse_args`: a bad zenoh flag or variable is refused
+    by `parser` (exit 2, with the message that says which)."""
+    try:
+        return settings_from_args(args)
+    except ValueError as exc:
+        parser.error(str(exc))
+
+
 def build_config(settings: ZenohSettings) -> zenoh.Config:
     """A zenoh.Config for `settings`, multicast scouting forced off."""
     config = zenoh.Config.from_file(str(settings.config_file)) if settings.config_file else zenoh.Config()

@@ -25,7 +25,7 @@ from mcap.exceptions import McapError
 from bus_schema import keys
 from bus_schema.bus import Bus
 from bus_schema.runtime import run, setup_logging
-from bus_schema.zconfig import add_zenoh_args, settings_from_args
+from bus_schema.zconfig import add_zenoh_args, settings_or_refuse
 from deploy import bag
 from deploy.procfile import ProcSpec
 
@@ -98,10 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if not args.out.is_dir():
         parser.error(f"--out must be an existing folder, got {str(args.out)!r}")
-    try:
-        zsettings = settings_from_args(args)
-    except ValueError as exc:
-        parser.error(str(exc))
+    zsettings = settings_or_refuse(parser, args)
     setup_logging(PROCESS)
     out: Path = args.out
     return run(zsettings, PROCESS, lambda b, stop: run_bagger(b, out, stop))

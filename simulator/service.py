@@ -48,7 +48,7 @@ from bus_schema.messages import (
     Twist,
 )
 from bus_schema.runtime import run, setup_logging
-from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_from_args
+from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_or_refuse
 from simulator.detection import detect_items
 from simulator.engine import SimConfig, Simulation
 from simulator.items import COLOUR_ORDER
@@ -677,10 +677,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     settings = parse_settings(parser, args)
-    try:
-        zsettings: ZenohSettings = settings_from_args(args)
-    except ValueError as exc:
-        parser.error(str(exc))
+    zsettings: ZenohSettings = settings_or_refuse(parser, args)
     setup_logging(PROCESS)
 
     async def _main(bus: Bus, stop: asyncio.Event) -> None:

@@ -10,9 +10,9 @@ import sys
 
 from bus_schema import world
 from bus_schema.bus import Bus
-from bus_schema.params import ParamsError, ParamServer, add_params_arg, load_section, serving
+from bus_schema.params import ParamServer, add_params_arg, section_or_refuse, serving
 from bus_schema.runtime import run, setup_logging
-from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_from_args
+from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_or_refuse
 from services.controller import params as controller_params
 from services.controller.service import Controller, ControllerSettings
 from services.controller.strategy import available_strategies
@@ -39,14 +39,8 @@ def parse_args(argv: list[str] | None) -> tuple[ControllerSettings, ZenohSetting
         parser.error(f"--return-time must be a non-negative number of seconds, got {args.return_time}")
     if args.nav_timeout is not None and not (math.isfinite(args.nav_timeout) and args.nav_timeout > 0):
         parser.error(f"--nav-timeout must be a positive number of seconds, got {args.nav_timeout}")
-    try:
-        zsettings = settings_from_args(args)
-    except ValueError as exc:
-        parser.error(str(exc))
-    try:
-        section = load_section(args.params, controller_params.SECTION, controller_params.Section)
-    except ParamsError as exc:
-        parser.error(f"--params {exc}")
+    zsettings = settings_or_refuse(parser, args)
+    section = section_or_refuse(parser, args.params, controller_params.SECTION, controller_params.Section)
     settings = controller_params.settings(ControllerSettings(args.robot, args.robots, args.strategy), section)
     flags = {"return_time": args.return_time, "nav_timeout": args.nav_timeout}  # an explicit flag beats the file
     settings = dataclasses.replace(settings, **{k: v for k, v in flags.items() if v is not None})

@@ -8,7 +8,7 @@ import sys
 
 from bus_schema import world
 from bus_schema.runtime import run, setup_logging
-from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_from_args
+from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_or_refuse
 from services.item_assessment import service
 from services.item_assessment.assess import Camera
 
@@ -23,10 +23,7 @@ def parse_args(argv: list[str] | None) -> tuple[Camera, ZenohSettings]:
         parser.error(f"--focal-length must be a positive number of pixels, got {args.focal_length}")
     if not (math.isfinite(args.item_diameter) and 0 < args.item_diameter < 10):
         parser.error(f"--item-diameter must be a positive length under 10 m, got {args.item_diameter}")
-    try:
-        settings = settings_from_args(args)
-    except ValueError as exc:
-        parser.error(str(exc))
+    settings = settings_or_refuse(parser, args)
     return Camera(args.focal_length, args.item_diameter), settings
 
 

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from bus_schema.runtime import run, setup_logging
-from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_from_args
+from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_or_refuse
 from services.logger import service
 from services.logger.service import LoggerSettings
 
@@ -19,10 +19,7 @@ def parse_args(argv: list[str] | None) -> tuple[LoggerSettings, ZenohSettings]:
     args = parser.parse_args(argv)
     if args.out.exists() and not args.out.is_dir():
         parser.error(f"--out {args.out} exists and is not a directory")
-    try:
-        zsettings = settings_from_args(args)
-    except ValueError as exc:
-        parser.error(str(exc))
+    zsettings = settings_or_refuse(parser, args)
     return LoggerSettings(args.out), zsettings
 
 

@@ -6,9 +6,9 @@ import argparse
 import sys
 
 from bus_schema import world
-from bus_schema.params import ParamsError, ParamServer, add_params_arg, load_section, serving
+from bus_schema.params import ParamServer, add_params_arg, section_or_refuse, serving
 from bus_schema.runtime import run, setup_logging
-from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_from_args
+from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_or_refuse
 from services.nav_planner import params as nav_params
 from services.nav_planner import service
 from services.nav_planner.service import NavSettings
@@ -24,14 +24,8 @@ def parse_args(argv: list[str] | None) -> tuple[NavSettings, ZenohSettings]:
     args = parser.parse_args(argv)
     if problem := world.fleet_problem(args.robots, args.robot):
         parser.error(problem)
-    try:
-        zsettings = settings_from_args(args)
-    except ValueError as exc:
-        parser.error(str(exc))
-    try:
-        section = load_section(args.params, nav_params.SECTION, nav_params.Section)
-    except ParamsError as exc:
-        parser.error(f"--params {exc}")
+    zsettings = settings_or_refuse(parser, args)
+    section = section_or_refuse(parser, args.params, nav_params.SECTION, nav_params.Section)
     params = ParamServer(nav_params.SECTION, section)
     return NavSettings(args.robot, args.robots, not args.no_obstacles, params), zsettings
 

@@ -7,9 +7,9 @@ import math
 import sys
 
 from bus_schema import world
-from bus_schema.params import ParamsError, ParamServer, add_params_arg, load_section, serving
+from bus_schema.params import ParamServer, add_params_arg, section_or_refuse, serving
 from bus_schema.runtime import run, setup_logging
-from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_from_args
+from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_or_refuse
 from services.nav.geometry import Pose2
 from services.pose import params as pose_params
 from services.pose import service
@@ -44,14 +44,8 @@ def parse_args(argv: list[str] | None) -> tuple[PoseSettings, ZenohSettings]:
             parser.error(f"--initial-pose must be three finite numbers x,y,yaw, got {args.initial_pose!r}")
         if not world.occupancy_grid(not args.no_obstacles).is_free(initial[0], initial[1]):
             parser.error(f"--initial-pose ({initial[0]}, {initial[1]}) is not a free cell of the map")
-    try:
-        zsettings = settings_from_args(args)
-    except ValueError as exc:
-        parser.error(str(exc))
-    try:
-        params = ParamServer(pose_params.SECTION, load_section(args.params, pose_params.SECTION, pose_params.Section))
-    except ParamsError as exc:
-        parser.error(f"--params {exc}")
+    zsettings = settings_or_refuse(parser, args)
+    params = ParamServer(pose_params.SECTION, section_or_refuse(parser, args.params, pose_params.SECTION, pose_params.Section))
     return PoseSettings(args.robot, args.robots, initial, not args.no_obstacles, not args.no_localise, params), zsettings
 
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from bus_schema.params import ParamsError, ParamServer, add_params_arg, load_section, serving
+from bus_schema.params import ParamServer, add_params_arg, section_or_refuse, serving
 from bus_schema.runtime import run, setup_logging
-from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_from_args
+from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_or_refuse
 from services.random_goal import params as goal_params
 from services.random_goal import service
 from services.random_goal.service import RandomGoalSettings
@@ -20,14 +20,11 @@ def parse_args(argv: list[str] | None) -> tuple[RandomGoalSettings, ZenohSetting
     add_params_arg(parser)
     add_zenoh_args(parser)
     args = parser.parse_args(argv)
+    zsettings = settings_or_refuse(parser, args)
+    section = section_or_refuse(parser, args.params, goal_params.SECTION, goal_params.Section)
     try:
-        zsettings = settings_from_args(args)
-    except ValueError as exc:
-        parser.error(str(exc))
-    try:
-        section = load_section(args.params, goal_params.SECTION, goal_params.Section)
         goal_params.check(section)
-    except (ParamsError, ValueError) as exc:
+    except ValueError as exc:
         parser.error(f"--params {exc}")
     params = ParamServer(goal_params.SECTION, section)
     return RandomGoalSettings(args.seed, not args.no_obstacles, params), zsettings

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from bus_schema import world
 from bus_schema.runtime import run, setup_logging
-from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_from_args
+from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_or_refuse
 from services.recorder import service
 from services.recorder.recorder import RecorderSettings
 
@@ -41,10 +41,7 @@ def parse_args(argv: list[str] | None) -> tuple[RecorderSettings, ZenohSettings]
         parser.error(f"--out {args.out} exists and is not a directory")
     if problem := world.fleet_problem(args.robots):
         parser.error(problem)
-    try:
-        zsettings = settings_from_args(args)
-    except ValueError as exc:
-        parser.error(str(exc))
+    zsettings = settings_or_refuse(parser, args)
     return RecorderSettings(out=args.out, robots=args.robots, grpc_port=args.grpc_port, web_port=args.web_port), zsettings
 
 

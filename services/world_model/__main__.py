@@ -9,7 +9,7 @@ import sys
 from bus_schema import world
 from bus_schema.bus import Bus
 from bus_schema.runtime import run, setup_logging
-from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_from_args
+from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_or_refuse
 from services.world_model.service import WorldModelSettings, run_world_model
 
 
@@ -24,10 +24,7 @@ def parse_args(argv: list[str] | None) -> tuple[WorldModelSettings, ZenohSetting
         parser.error(f"--robots must be 1..{world.MAX_ROBOTS}, got {args.robots}")
     if not args.strategy or not args.strategy.replace("_", "").isalnum():
         parser.error(f"--strategy must be a strategy name, got {args.strategy!r}")
-    try:
-        zsettings = settings_from_args(args)
-    except ValueError as exc:
-        parser.error(str(exc))
+    zsettings = settings_or_refuse(parser, args)
     return WorldModelSettings(args.robots, args.strategy, not args.no_obstacles), zsettings
 
 
