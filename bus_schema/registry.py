@@ -188,12 +188,19 @@ def matching(rel: str) -> tuple[Entry, ...]:
     return tuple(entry for entry, pattern in _exprs() if pattern.intersects(expr))
 
 
+ROBOT_KINDS = ("controller", "nav_planner", "pose")  # process kinds that run once per robot, as `{kind}-{robot}`
+
+
+def process_names(kinds: Sequence[str], robots: Sequence[str]) -> list[str]:
+    """The processes of `kinds` in a mission of `robots`: `{kind}-{robot}` per robot for robot
+    processes, the kind alone for the fleet's own (world_model, random_goal, ...)."""
+    per_robot = [f"{kind}-{robot}" for robot in robots for kind in kinds if kind in ROBOT_KINDS]
+    return [*per_robot, *(kind for kind in kinds if kind not in ROBOT_KINDS)]
+
+
 def paced_participants(robots: Sequence[str]) -> list[str]:
-    """The names of the paced participants of a mission: `{kind}-{robot}` per robot for robot
-    processes, the kind alone for the fleet's world model."""
-    entry = BY_KEY["pace/{participant}"]
-    names = [f"{kind}-{robot}" for robot in robots for kind in entry.publishers if kind != "world_model"]
-    return [*names, "world_model"]
+    """The names of the paced participants of a mission."""
+    return process_names(BY_KEY["pace/{participant}"].publishers, robots)
 
 
 def instances(entry: Entry, robots: Sequence[str]) -> list[str]:
@@ -202,6 +209,8 @@ def instances(entry: Entry, robots: Sequence[str]) -> list[str]:
         return [entry.instance(robot=r) for r in robots]
     if "{participant}" in entry.key:
         return [entry.instance(participant=p) for p in paced_participants(robots)]
+    if "{process}" in entry.key and entry.kind is not Kind.TOKEN:  # a queryable of each process that serves it
+        return [entry.instance(process=p) for p in process_names(entry.publishers, robots)]
     if "{" in entry.key:
         return []  # alive/{process}: tokens, not fuzzed
     return [entry.key]

@@ -87,6 +87,7 @@ class ChaosOptions:
     verify_recording: bool = True
     strategy: str = DEFAULT_STRATEGY
     settle: float = SETTLE  # [sim s] see SETTLE
+    lockstep: bool = False  # the exact lock step (`auro up --lockstep`): a clean run of a seed repeats exactly
 
 
 @dataclass
@@ -533,7 +534,7 @@ async def run_chaos(options: ChaosOptions, extra: Callable[[Bus, Chaos], Awaitab
     params = {
         "robots": str(options.robots), "seed": str(options.seed), "duration": f"{options.duration:g}",
         "speed": options.speed, "camera": "fast", "strategy": options.strategy, "out": str(out), "obstacles_flag": "",
-        "sim_extra": "",
+        "sim_extra": "--lag 0" if options.lockstep else "",
     }  # fmt: skip
     specs = procfile.expand(procfile.load(options.procfile), params, robot_ids(options.robots))
     candidates = [ROUTER, *(s.name for s in specs if s.name != SIMULATOR)]
@@ -623,7 +624,8 @@ def write_summary(options: ChaosOptions, result: RunResult, monitor: MissionMoni
     included, a chaos run reports too); returns it."""
     args = argparse.Namespace(
         robots=options.robots, seed=options.seed, duration=options.duration, speed=options.speed,
-        strategy=options.strategy, camera="fast", no_obstacles=False, odom_noise=None, lockstep=False, port=options.port,
+        strategy=options.strategy, camera="fast", no_obstacles=False, odom_noise=None, lockstep=options.lockstep,
+        port=options.port,
     )  # fmt: skip
     summary = build_summary(args, result, monitor, [], out)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
@@ -727,6 +729,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "default: run one first into OUT/clean",
     )  # fmt: skip
     p.add_argument("--no-clean", action="store_true", help="no clean run: the score is not compared")
+    p.add_argument("--lockstep", action="store_true",
+                   help="both runs in the exact lock step, so the clean run is what this seed does without faults")
     p.set_defaults(func=cmd_chaos, subparser=p)
 
 
@@ -751,6 +755,7 @@ def cmd_chaos(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     options = ChaosOptions(
         out=args.out, duration=args.duration, kills=args.kills, robots=args.robots, seed=args.seed, port=args.port,
         victims=victims, namespace=os.environ.get("AURO_NAMESPACE", keys.DEFAULT_NAMESPACE), strategy=args.strategy,
+        lockstep=args.lockstep,
     )  # fmt: skip
     try:
         if args.no_clean:

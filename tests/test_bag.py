@@ -83,6 +83,7 @@ class TestBagFile:
         for i in range(20, 30):
             writer.add(keys.odom("robot1"), _odom(i * 0.02))
         writer.flush()
+        writer._file.close()  # the process died: its file is closed without a footer
         data = path.read_bytes()
         path.write_bytes(data[: (first + len(data)) // 2])  # the second chunk loses its tail
         got = bag.read(path)

@@ -154,11 +154,11 @@ class TestRealBenchmark:
         code = cli.main(["bench", "mission", "--robots", "1", "--runs", "1", "--duration", "30", "--out", str(tmp_path)])
         out = capsys.readouterr().out
         assert code == 0, out
-        run = results.load_run(tmp_path / "runs" / "seed-r1-s100")
+        run = results.load_run(tmp_path / "runs" / "fleet-r1-s100")  # the default strategy, as auro up
         assert run.completed and run.sim_seconds == pytest.approx(30.0, abs=0.05) and run.times[-1] >= 29.0
-        assert (tmp_path / "runs" / "seed-r1-s100" / "recording.rrd").exists()
+        assert (tmp_path / "runs" / "fleet-r1-s100" / "recording.rrd").exists()
         table = (tmp_path / "table.md").read_text(encoding="utf-8")
-        assert "| seed | 1 | 1 |" in table and table in out
+        assert "| fleet | 1 | 1 |" in table and table in out
         assert (tmp_path / "score_vs_time.png").read_bytes()[:4] == b"\x89PNG"
         meta = json.loads((tmp_path / "bench.json").read_text(encoding="utf-8"))
         assert meta["seeds"] == [100] and meta["failed"] == []

@@ -38,7 +38,11 @@ LISTENERS = ("simulator", "controller-robot1", "pose-robot1", "nav_planner-robot
 
 
 def options(out: Path) -> ChaosOptions:
-    return ChaosOptions(out=out, duration=DURATION, kills=0, seed=SEED, port=free_port(), namespace="fuzz", strategy="fleet")
+    # In the lock step the clean run of the seed is exact, so the fuzzed run is compared with what
+    # the same mission does without the fuzzer, not with one draw of a run-to-run spread (at the
+    # default lag, seed 3 scored 15 to 75 in 120 s).
+    return ChaosOptions(out=out, duration=DURATION, kills=0, seed=SEED, port=free_port(), namespace="fuzz", strategy="fleet",
+                        lockstep=True)  # fmt: skip
 
 
 class TestFuzzedMission:

@@ -67,6 +67,8 @@ class TestStrategies:
         assert {t.rel for t in found if t.query} == {
             keys.SIM_ITEM_LOG_HISTORY, keys.SVC_ITEM_ASSESSMENT, keys.SVC_RANDOM_GOAL,
             *(k(r) for r in world.robot_ids(2) for k in (keys.nav_goal, keys.nav_cancel)),
+            *(f"{p}/param/{verb}" for verb in ("get", "set")
+              for p in registry.process_names(registry.BY_KEY["{process}/param/get"].publishers, world.robot_ids(2))),
         }  # fmt: skip
 
     @pytest.mark.parametrize("message_type", _TYPES, ids=lambda t: t.__name__)

@@ -164,6 +164,11 @@ class TestDerived:
         pace = registry.instances(registry.BY_KEY["pace/{participant}"], robots)
         assert "pace/controller-robot2" in pace and "pace/world_model" in pace and "pace/pose-robot1" in pace
         assert registry.instances(registry.BY_KEY["alive/{process}"], robots) == []
+        params = registry.instances(registry.BY_KEY["{process}/param/get"], robots)  # each process that serves it
+        assert params == [
+            "controller-robot1/param/get", "nav_planner-robot1/param/get", "pose-robot1/param/get",
+            "controller-robot2/param/get", "nav_planner-robot2/param/get", "pose-robot2/param/get", "random_goal/param/get",
+        ]  # fmt: skip
 
 
 def _imports(path: Path) -> set[str]:
