@@ -23,19 +23,16 @@ def active(service: NavPlannerService) -> str | None:
     return service.nav.active.goal.goal_id if service.nav.active is not None else None
 
 
-async def test_a_request_before_the_tick_at_its_stamp_waits_for_it(bus: Bus) -> None:
-    """Sent at 0.05 s and arriving before the planner ticked 0.05 s, the goal is answered only
-    after that tick, and takes effect at the next one: as if it had arrived after the tick."""
+async def test_a_goal_takes_effect_at_the_tick_after_its_stamp_whichever_comes_first(bus: Bus) -> None:
+    """Sent at 0.05 s, a goal is answered at once (from the map alone) and takes effect at the
+    tick after 0.05 s, whether it arrived before or after the planner's own tick at 0.05 s."""
     early, late = planner(bus), planner(bus)
     for service in (early, late):
         service.tick(0.0)
-    answer = asyncio.create_task(early.on_goal(NavGoal(goal_id="g", x=1.0, y=0.0, stamp=0.05)))
-    await asyncio.sleep(0.05)
-    assert not answer.done()  # waits for the tick at its stamp
+    assert (await asyncio.wait_for(early.on_goal(NavGoal(goal_id="g", x=1.0, y=0.0, stamp=0.05)), 0.3)).accepted
     early.tick(0.05)
-    assert (await asyncio.wait_for(answer, 1.0)).accepted
     late.tick(0.05)
-    assert (await late.on_goal(NavGoal(goal_id="g", x=1.0, y=0.0, stamp=0.05))).accepted  # at once
+    assert (await asyncio.wait_for(late.on_goal(NavGoal(goal_id="g", x=1.0, y=0.0, stamp=0.05)), 0.3)).accepted
     for service in (early, late):
         assert active(service) is None
         service.tick(0.10)
@@ -78,14 +75,15 @@ async def test_unstamped_and_implausible_requests_count_from_the_present(bus: Bu
         assert active(service) == "g"
 
 
-async def test_a_request_before_the_first_tick_waits_for_it(bus: Bus) -> None:
-    """A request stamped at the clock's start that arrives before the planner's first tick is
-    answered after it."""
+async def test_a_cancel_before_the_first_tick_waits_for_it(bus: Bus) -> None:
+    """A cancel stamped at the clock's start that arrives before the planner's first tick is
+    answered after it (a goal sent at 0.0 took effect at the tick after 0.0)."""
     service = planner(bus)
-    answer = asyncio.create_task(service.on_goal(NavGoal(goal_id="g", x=1.0, y=0.0, stamp=0.0)))
+    assert (await service.on_goal(NavGoal(goal_id="g", x=1.0, y=0.0, stamp=0.0))).accepted
+    answer = asyncio.create_task(service.on_cancel(NavCancel(goal_id="g", stamp=0.0)))
     await asyncio.sleep(0.05)
     assert not answer.done()
     service.tick(0.0)
-    assert (await asyncio.wait_for(answer, 1.0)).accepted
+    assert (await asyncio.wait_for(answer, 1.0)).canceled
     service.tick(0.05)
-    assert active(service) == "g"
+    assert active(service) is None  # the goal and its cancel both took effect at 0.05

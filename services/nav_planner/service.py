@@ -165,13 +165,16 @@ class NavPlannerService:
 
     # A goal or cancel carries the client's sim time when it sent it. The controller that sends
     # them wakes at the same clock stamps as this loop, so whether a request beats this loop's own
-    # tick at that stamp is a race: the request first waits until this loop has ticked up to its
-    # stamp, is answered from that state, and takes effect at the next tick. So the answer and
-    # the tick are the same whichever wins (a repeatable lock step), at the cost of at most one
-    # control period. A request without a stamp counts from this loop's present time.
+    # tick at that stamp is a race. Either takes effect at the first tick after its stamp, and a
+    # cancel (whose answer depends on whether its goal already ended) first waits until this loop
+    # has ticked up to its stamp. So answers and ticks are the same whichever wins (a repeatable
+    # lock step), at the cost of at most one control period; a goal's answer (map checks only)
+    # does not wait, so the controller and this loop keep working side by side. A request without
+    # a stamp counts from this loop's present time.
 
-    async def _counted_from(self, stamp: float | None) -> float:
-        """The sim time [s] a request sent at `stamp` counts from, once every tick up to it has run."""
+    def _counted_from(self, stamp: float | None) -> float:
+        """The sim time [s] a request sent at `stamp` counts from (it takes effect at the first tick
+        after it): its stamp, or the present for one without a plausible stamp."""
         now = self.clock.now
         if stamp is None:
             return now
@@ -179,6 +182,14 @@ class NavPlannerService:
             self._refused.warning("stamp", "request stamped %.6g s, far past the clock (%.3f s): counted from now",
                                   stamp, now)  # fmt: skip
             return now
+        return stamp
+
+    async def _ticked_up_to_stamp(self, stamp: float | None) -> float:
+        """`_counted_from(stamp)`, once every tick up to it has run: for an answer that depends on
+        the navigator's state (a cancel: whether its goal already ended)."""
+        if stamp is None:
+            return self._counted_from(None)
+        stamp = self._counted_from(stamp)
         if _ticked_up_to(self._ticked_through, stamp):
             return stamp
         fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
@@ -200,7 +211,8 @@ class NavPlannerService:
                     fut.set_result(None)
 
     async def on_goal(self, goal: NavGoal) -> NavGoalResponse:
-        counted_from = await self._counted_from(goal.stamp)
+        # The answer depends on the map alone, so it need not wait for this loop's tick at the stamp.
+        counted_from = self._counted_from(goal.stamp)
         spec = GoalSpec(
             goal.goal_id, goal.x, goal.y, goal.yaw, goal.xy_tolerance, goal.yaw_tolerance, goal.time_limit,
             tuple((k.x, k.y, k.radius) for k in goal.keep_out),
@@ -223,7 +235,7 @@ class NavPlannerService:
         return goal_id
 
     async def on_cancel(self, cancel: NavCancel) -> NavCancelResponse:
-        counted_from = await self._counted_from(cancel.stamp)
+        counted_from = await self._ticked_up_to_stamp(cancel.stamp)
         target = self._pending_goal()
         if target is None:
             return NavCancelResponse(goal_id=cancel.goal_id, canceled=False, reason="no active goal")
