@@ -120,6 +120,17 @@ def settings_from_args(args: argparse.Namespace, env: Mapping[str, str] | None =
     )
 
 
+def port(text: str) -> int:
+    """A TCP port number, 1..65535 (an argparse type)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a TCP port number, got {text!r}") from None
+    if not 1 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"must be 1..65535, got {value}")
+    return value
+
+
 def settings_or_refuse(parser: argparse.ArgumentParser, args: argparse.Namespace) -> ZenohSettings:
     """`settings_from_args` for a command's `parse_args`: a bad zenoh flag or variable is refused
     by `parser` (exit 2, with the message that says which)."""

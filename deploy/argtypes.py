@@ -89,17 +89,6 @@ def positive_wall_seconds(text: str) -> float:
     return _positive(text, "wall seconds")
 
 
-def port(text: str) -> int:
-    """A TCP port number, 1..65535."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a TCP port number, got {text!r}") from None
-    if not 1 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"must be 1..65535, got {value}")
-    return value
-
-
 def speed(text: str) -> str:
     if text == "max":
         return text

@@ -46,8 +46,8 @@ from bus_schema.bus import Alive, Bus, Envelope, QueryError, QueryTimeout, Relia
 from bus_schema.messages import FleetState, ItemLog, ItemLogHistory, ItemLogHistoryRequest, SimTruth, WorldItems
 from bus_schema.world import ITEM_RULE_PERIOD, MAX_ROBOTS, robot_ids
 from bus_schema.zconfig import DEFAULT_PORT
+from bus_schema.zconfig import port as _port
 from deploy import procfile
-from deploy.argtypes import port as _port
 from deploy.argtypes import positive_seconds as _positive_seconds
 from deploy.argtypes import robots as _robots
 from deploy.claim_audit import ClaimAudit, DoubleClaim

@@ -28,11 +28,11 @@ from bus_schema.bus import Bus
 from bus_schema.messages import Clock, EStop, EStopState
 from bus_schema.world import MAX_ROBOTS, occupancy_grid, robot_ids
 from bus_schema.zconfig import DEFAULT_PORT, env_namespace, mission_client
+from bus_schema.zconfig import port as _port
 from deploy import bag, bagger, compose, hosts, introspect, procfile, referee, replay
 from deploy import params as params_file
 from deploy.argtypes import CAMERAS, positive_wall_seconds
 from deploy.argtypes import non_negative as _non_negative
-from deploy.argtypes import port as _port
 from deploy.argtypes import positive_seconds as _positive_seconds
 from deploy.argtypes import robots as _robots
 from deploy.argtypes import speed as _speed

@@ -35,8 +35,8 @@ from bus_schema.bus import Bus, QueryError, QueryTimeout
 from bus_schema.codec import DecodeError, decode
 from bus_schema.keys import DEFAULT_NAMESPACE
 from bus_schema.messages import Clock, PaceAck
-from bus_schema.zconfig import DEFAULT_PORT, ConfigError, ZenohSettings, env_namespace, mission_client
-from deploy.argtypes import count, port, positive_wall_seconds
+from bus_schema.zconfig import DEFAULT_PORT, ConfigError, ZenohSettings, env_namespace, mission_client, port
+from deploy.argtypes import count, positive_wall_seconds
 from deploy.runner import NODES_FILE, port_listening
 
 EXIT_FAILED = 1  # no router, no reply, an error reply, fewer messages than asked for

@@ -21,8 +21,8 @@ from pydantic import BaseModel, Field, ValidationError, create_model
 from bus_schema import params as bp
 from bus_schema.bus import Bus, QueryError, QueryTimeout
 from bus_schema.messages import ParamGet, ParamReply, ParamSet
-from bus_schema.zconfig import DEFAULT_PORT, ConfigError, mission_client
-from deploy.argtypes import port, positive_wall_seconds
+from bus_schema.zconfig import DEFAULT_PORT, ConfigError, mission_client, port
+from deploy.argtypes import positive_wall_seconds
 from deploy.runner import port_listening
 from services.controller import params as controller_params
 from services.nav_planner import params as nav_params

@@ -27,9 +27,9 @@ from mcap.exceptions import McapError
 from bus_schema import keys
 from bus_schema.bus import Bus, Envelope
 from bus_schema.messages import Clock, PaceAck
-from bus_schema.zconfig import DEFAULT_PORT, ZenohSettings, mission_client
+from bus_schema.zconfig import DEFAULT_PORT, ZenohSettings, mission_client, port
 from deploy import bag
-from deploy.argtypes import count, port, positive_wall_seconds
+from deploy.argtypes import count, positive_wall_seconds
 from deploy.argtypes import speed as speed_type
 from simulator.pacing import ClockSchedule, PaceGate, WallPacer, participant_name
 

@@ -10,27 +10,17 @@ from pathlib import Path
 
 from bus_schema import world
 from bus_schema.runtime import run, setup_logging
-from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_or_refuse
+from bus_schema.zconfig import ZenohSettings, add_zenoh_args, port, settings_or_refuse
 from services.recorder import service
 from services.recorder.recorder import RecorderSettings
-
-
-def _port(text: str) -> int:
-    try:
-        port = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
-    if not 1 <= port <= 65535:
-        raise argparse.ArgumentTypeError(f"port must be 1..65535, got {port}")
-    return port
 
 
 def parse_args(argv: list[str] | None) -> tuple[RecorderSettings, ZenohSettings]:
     parser = argparse.ArgumentParser(prog="python -m services.recorder", description=__doc__)
     parser.add_argument("--out", type=Path, required=True, help="output directory for recording.rrd")
     parser.add_argument("--robots", type=int, default=1, help="fleet size (1..3)")
-    parser.add_argument("--grpc-port", type=_port, help="also serve the recording live on 127.0.0.1:PORT (rerun gRPC)")
-    parser.add_argument("--web-port", type=_port, help="serve rerun's web viewer on 127.0.0.1:PORT (needs --grpc-port)")
+    parser.add_argument("--grpc-port", type=port, help="also serve the recording live on 127.0.0.1:PORT (rerun gRPC)")
+    parser.add_argument("--web-port", type=port, help="serve rerun's web viewer on 127.0.0.1:PORT (needs --grpc-port)")
     add_zenoh_args(parser)
     args = parser.parse_args(argv)
     if args.web_port is not None and args.grpc_port is None:
