@@ -27,7 +27,7 @@ from services.controller.fleet import FleetStrategy
 from services.controller.fleet_plan import Explorer
 from services.controller.oracle import OracleParams, OracleStrategy, TruthBelief, held_cluster, resolve_claims, truth_items
 from services.controller.strategy import Action, Event, Log, Publish, SendGoal, Snapshot, StrategyContext, load_strategy
-from services.world_model.fusion import Coverage
+from services.mapping.fusion import Coverage
 
 VALUE = {Colour.RED: 5, Colour.GREEN: 10, Colour.BLUE: 15}
 PARAMS = OracleParams()

@@ -22,7 +22,7 @@ from services.controller.fleet_plan import (
     round_trip,
     upgrade_bonus,
 )
-from services.world_model.fusion import Coverage
+from services.mapping.fusion import Coverage
 
 P = PlanParams()
 

@@ -35,7 +35,7 @@ from services.controller.fleet import FleetStrategy, State
 from services.controller.fleet_plan import Explorer
 from services.controller.oracle import OracleStrategy
 from services.controller.strategy import Action, Event, GoalResponse, NavResult, Publish, SendGoal, Snapshot, StrategyContext
-from services.world_model.fusion import Coverage
+from services.mapping.fusion import Coverage
 
 
 @pytest.fixture(scope="module")

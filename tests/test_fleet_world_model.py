@@ -11,9 +11,9 @@ import pytest
 
 from bus_schema import world
 from bus_schema.messages import Colour, Item
-from services.world_model import camera
-from services.world_model.fusion import WorldModel, membership_centre, nearest_centre
-from services.world_model.history import PoseHistory
+from services.mapping import camera
+from services.mapping.fusion import WorldModel, membership_centre, nearest_centre
+from services.mapping.history import PoseHistory
 from simulator import detection
 from simulator.engine import SimConfig, Simulation
 

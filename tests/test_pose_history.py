@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import random
 
-from services.world_model.history import PoseHistory
+from services.mapping.history import PoseHistory
 
 
 def test_a_held_stamp_gives_back_its_sample_exactly() -> None:

@@ -34,9 +34,9 @@ from bus_schema.messages import (
 from services.controller.fleet_plan import ItemView
 from services.controller.fleet_types import TOP, FleetParams, Target
 from services.controller.strategy import Snapshot
-from services.world_model import camera
-from services.world_model.fusion import WorldModel
-from services.world_model.history import PoseHistory
+from services.mapping import camera
+from services.mapping.fusion import WorldModel
+from services.mapping.history import PoseHistory
 
 Inputs = Mapping[str, tuple[str, type[BaseModel]]]
 Frame = list[tuple[camera.Measurement, Colour]]  # this robot's newest camera frame, measured

@@ -36,7 +36,7 @@ from services.controller.fleet_plan import HOME_GOAL_X, Explorer, Option
 from services.controller.fleet_rules import first_prospector, further_look, look_again, stale_share, sweep_points
 from services.controller.fleet_types import TOP, FleetParams, Goal, GoalKind, OptionKind, Purpose, State, Target, Task
 from services.controller.strategy import Action, Log, Snapshot, Strategy, StrategyContext, Transition
-from services.world_model.fusion import Coverage, membership_centre
+from services.mapping.fusion import Coverage, membership_centre
 
 
 class FleetStrategy(Strategy):

@@ -24,8 +24,8 @@ import numpy.typing as npt
 
 from bus_schema import world
 from bus_schema.messages import Colour
-from services.world_model import camera
-from services.world_model.camera import Occlusion
+from services.mapping import camera
+from services.mapping.camera import Occlusion
 
 F64 = npt.NDArray[np.float64]
 

@@ -1,1 +1,2 @@
-"""The fleet's shared world model: fused item map, claims arbiter and camera coverage."""
+"""The fleet's shared world model process; its algorithms (fusion, camera model, pose history)
+are the pure library services.mapping."""

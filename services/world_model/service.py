@@ -30,8 +30,8 @@ from bus_schema.messages import (
     WorldItem,
     WorldItems,
 )
-from services.world_model.fusion import WorldModel
-from services.world_model.history import PoseHistory
+from services.mapping.fusion import WorldModel
+from services.mapping.history import PoseHistory
 
 log = logging.getLogger("auro.world_model")
 

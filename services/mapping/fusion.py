@@ -34,8 +34,8 @@ import numpy.typing as npt
 
 from bus_schema import world
 from bus_schema.messages import ITEM_VALUES, Colour, Item
-from services.world_model import camera
-from services.world_model.camera import Measurement, Occlusion
+from services.mapping import camera
+from services.mapping.camera import Measurement, Occlusion
 
 F64 = npt.NDArray[np.float64]
 
