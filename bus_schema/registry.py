@@ -3,8 +3,10 @@
 Each entry names a key once, as a template relative to the namespace (`{robot}/cmd_vel`), with
 the pydantic type of its payload (of its request and reply, for a queryable), whether it is
 per robot, its delivery (must-arrive: congestion control BLOCK on a reliable link; droppable:
-zenoh's default DROP) and who publishes and reads it. The QoS of every publisher
-(`keys.must_arrive`), the fuzzer's targets and the README's bus table derive from it.
+zenoh's default DROP), who publishes and reads it and, for a queryable, who may call it. The QoS
+of every publisher (`keys.must_arrive`), the fuzzer's targets, the recorder's subscriptions, the
+secure deployment's access control (deploy/secure/configs.py) and the README's bus table derive
+from it.
 """
 
 from __future__ import annotations
@@ -34,6 +36,16 @@ class Delivery(StrEnum):
     KEPT = "must-arrive, kept"  # BLOCK, and the publisher caches samples for late or reconnecting readers
 
 
+class Callers(StrEnum):
+    """Who may query a queryable; the secure deployment's access control enforces it."""
+
+    SERVICES = "services"  # any service, not a read-only viewer (a `{robot}/...` key: that robot's processes only)
+    ANYONE = "anyone"  # services and read-only viewers: a read without side effects
+    # Only the processes on the server's own side: a robot process's own robot (its host), a
+    # fleet process's fleet-wide peers (the sim host). For a change that steers what it serves.
+    OWN_SIDE = "own side"
+
+
 @dataclass(frozen=True)
 class Entry:
     """One key of the bus. `key` is relative to the namespace; `{robot}` stands for a robot id,
@@ -48,6 +60,7 @@ class Entry:
     delivery: Delivery = Delivery.DROPPABLE
     reply: type[BaseModel] | None = None  # a queryable's answer; errors are `ServiceError`
     tick_output: bool = False  # published by a paced control loop at its ticks (see `keys.tick_output`)
+    callers: Callers = Callers.SERVICES  # who may query a queryable
 
     @property
     def per_robot(self) -> bool:
@@ -93,9 +106,9 @@ ENTRIES: tuple[Entry, ...] = (
     Entry(keys.SIM_ITEM_LOG_HISTORY, Kind.QUERYABLE, m.ItemLogHistoryRequest,
           "item logs after a sim time, for a restarted logger's gap", _SIM, ("logger",), reply=m.ItemLogHistory),
     Entry(keys.SVC_ITEM_ASSESSMENT, Kind.QUERYABLE, m.ItemAssessmentRequest, "the report's Item Assessment service",
-          ("item_assessment",), ("controller",), reply=m.ItemAssessmentReply),
+          ("item_assessment",), ("controller",), reply=m.ItemAssessmentReply, callers=Callers.ANYONE),
     Entry(keys.SVC_RANDOM_GOAL, Kind.QUERYABLE, m.RandomGoalRequest, "the report's Random Goal service",
-          ("random_goal",), ("controller",), reply=m.RandomGoalReply),
+          ("random_goal",), ("controller",), reply=m.RandomGoalReply, callers=Callers.ANYONE),
     # --- per robot -------------------------------------------------------------------------
     Entry("{robot}/cmd_vel", Kind.TOPIC, m.Twist, "linear x [m/s], angular z [rad/s]; the simulator clamps",
           ("nav_planner",), _SIM),
@@ -110,13 +123,13 @@ ENTRIES: tuple[Entry, ...] = (
     Entry("{robot}/state", Kind.TOPIC, m.FsmState, "FSM state and transitions", ("controller",), ("recorder",),
           Delivery.MUST_ARRIVE),
     Entry("{robot}/nav/goal", Kind.QUERYABLE, m.NavGoal, "NavigateToPose goal, with optional soft keep-out discs",
-          ("nav_planner",), ("controller",), reply=m.NavGoalResponse),
+          ("nav_planner",), ("controller",), reply=m.NavGoalResponse, callers=Callers.OWN_SIDE),
     Entry("{robot}/nav/cancel", Kind.QUERYABLE, m.NavCancel, "cancel the active (or a named) goal", ("nav_planner",),
-          ("controller",), reply=m.NavCancelResponse),
+          ("controller",), reply=m.NavCancelResponse, callers=Callers.OWN_SIDE),
     Entry("{robot}/nav/feedback", Kind.TOPIC, m.NavFeedback, "goal progress: distance and time remaining, recoveries",
           ("nav_planner",), ("controller",), tick_output=True),
     Entry("{robot}/nav/status", Kind.TOPIC, m.NavStatus, "goal result: ACTIVE, SUCCEEDED, ABORTED, CANCELED with a reason",
-          ("nav_planner",), ("controller", "recorder"), Delivery.MUST_ARRIVE, tick_output=True),
+          ("nav_planner",), ("controller",), Delivery.MUST_ARRIVE, tick_output=True),
     Entry("{robot}/nav/plan", Kind.TOPIC, m.NavPlan, "the planned path", ("nav_planner",), ("controller", "recorder"),
           tick_output=True),
     # --- fleet strategy ----------------------------------------------------------------------
@@ -129,9 +142,10 @@ ENTRIES: tuple[Entry, ...] = (
     # --- presence ----------------------------------------------------------------------------
     # --- parameters (bus_schema/params.py) -------------------------------------------------
     Entry("{process}/param/get", Kind.QUERYABLE, m.ParamGet, "a process's parameters: value, unit, range, live",
-          _PARAMS, ("auro param",), reply=m.ParamReply),
+          _PARAMS, ("auro param",), reply=m.ParamReply, callers=Callers.ANYONE),
+    # A set changes how a process drives its robot: no other robot, nor the sim host, may make it.
     Entry("{process}/param/set", Kind.QUERYABLE, m.ParamSet, "change one live parameter; others are refused",
-          _PARAMS, ("auro param",), reply=m.ParamReply),
+          _PARAMS, ("auro param",), reply=m.ParamReply, callers=Callers.OWN_SIDE),
     Entry("alive/{process}", Kind.TOKEN, None, "liveliness of each process", _ALL, ("auro up", "simulator")),
     Entry("alive/pace/{participant}", Kind.TOKEN, None, "a paced loop drives sim time", ("controller", "nav_planner",
           "pose", "world_model"), _SIM),
@@ -203,6 +217,19 @@ def paced_participants(robots: Sequence[str]) -> list[str]:
     return process_names(BY_KEY["pace/{participant}"].publishers, robots)
 
 
+def read_by(reader: str) -> list[Entry]:
+    """The topics a process kind subscribes to, as the registry lists them."""
+    return [e for e in topics() if reader in e.readers]
+
+
+def subscription(entry: Entry, robots: Sequence[str]) -> list[str]:
+    """The keys that subscribe to `entry` in a mission of `robots`: its pattern (`*/scan`), or each
+    robot's key where the pattern would also match another fixed key (`*/items` is `world/items` too)."""
+    if any(other is not entry and "{" not in other.key for other in matching(entry.pattern)):
+        return instances(entry, robots)
+    return [entry.pattern]
+
+
 def instances(entry: Entry, robots: Sequence[str]) -> list[str]:
     """The concrete keys of `entry` in a mission of `robots`."""
     if "{robot}" in entry.key:
@@ -223,7 +250,7 @@ def markdown_table() -> str:
         if e.kind is Kind.QUERYABLE:
             assert e.message is not None and e.reply is not None
             message = f"`{e.message.__name__}` -> `{e.reply.__name__}`"
-            delivery = "queryable"
+            delivery = "queryable" if e.callers is Callers.SERVICES else f"queryable, callers: {e.callers.value}"
         elif e.kind is Kind.TOKEN:
             message, delivery = "-", "liveliness token"
         else:

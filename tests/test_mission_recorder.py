@@ -9,13 +9,15 @@ import signal
 import subprocess
 import sys
 from pathlib import Path
+from typing import ClassVar
 
 import cv2
 import numpy as np
 import pytest
+import zenoh
 from conftest import ROOT, settle, stop_group
 
-from bus_schema import keys, world
+from bus_schema import keys, registry, world
 from bus_schema.bus import Bus
 from bus_schema.messages import (
     CameraFrame,
@@ -31,6 +33,7 @@ from bus_schema.messages import (
     RobotTruth,
     SimTruth,
 )
+from services.recorder.recorder import READER, Recorder, RecorderSettings, subscriptions
 from services.recorder.scene import Throttle, Trail, body_centre, robot_of, scan_points
 
 
@@ -112,6 +115,37 @@ class TestScene:
     def test_robot_of(self) -> None:
         """The robot id is the first chunk of a per-robot key."""
         assert robot_of("robot2/nav/plan") == "robot2"
+
+
+class TestSubscriptions:
+    # What the recorder subscribed to before its keys came from the registry.
+    BEFORE: ClassVar[set[str]] = {"*/pose_10hz", "sim/truth", "*/nav/plan", "*/scan", "robot1/items", "robot2/items", "*/camera", "*/state",
+              "item_log"}  # fmt: skip
+
+    def test_the_recorder_reads_what_the_registry_says_it_reads(self) -> None:
+        """Its subscriptions are the keys it had before, and they match a mission's keys of exactly the
+        topics that list it as a reader, every robot's."""
+        robots = ("robot1", "robot2")
+        subs = [zenoh.KeyExpr(keys.absolute(rel)) for rel, _ in subscriptions(robots)]
+        assert {str(k).removeprefix("auro/") for k in subs} == self.BEFORE
+        for entry in registry.topics():
+            concrete = registry.instances(entry, robots)
+            matched = [rel for rel in concrete if any(s.intersects(zenoh.KeyExpr(keys.absolute(rel))) for s in subs)]
+            expected = concrete if READER in entry.readers else []
+            assert matched == expected, entry.key
+
+    async def test_start_subscribes_to_each_key_with_its_registry_type(self, bus: Bus, tmp_path: Path) -> None:
+        """Recorder.start subscribes to the registry's keys, each decoded as the registry's message type."""
+        recorder = Recorder(bus, RecorderSettings(out=tmp_path, robots=2))
+        made: list[tuple[str, type]] = []
+        recorder.subscribe = lambda rel, message_type, _handler: made.append((rel, message_type))  # type: ignore[method-assign]
+        try:
+            recorder.start()
+        finally:
+            recorder.close()
+        assert sorted(made, key=str) == sorted(subscriptions(("robot1", "robot2")), key=str)
+        by_key = {registry.lookup(rel.replace("*", "robot1")): message_type for rel, message_type in made}
+        assert all(entry is not None and entry.message is message_type for entry, message_type in by_key.items())
 
 
 class TestRecorderProcess:

@@ -26,7 +26,7 @@ import logging
 import subprocess
 import sys
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from datetime import timedelta
 from pathlib import Path
@@ -36,7 +36,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 from pydantic import BaseModel
 
-from bus_schema import keys, world
+from bus_schema import registry, world
 from bus_schema.bus import Bus, Envelope, Inbox, RateLimitedLog
 from bus_schema.messages import (
     CameraFrame,
@@ -58,6 +58,7 @@ M = TypeVar("M", bound=BaseModel)
 TIMELINE = "sim_time"
 APPLICATION = "auro"
 RECORDING = "recording.rrd"
+READER = "recorder"  # the recorder's name among the registry's readers
 
 RGB = {Colour.RED: (230, 40, 40), Colour.GREEN: (40, 200, 60), Colour.BLUE: (50, 90, 240)}
 ROBOT_COLOURS = [(255, 0, 255), (255, 140, 0), (0, 200, 200)]  # per robot, estimated pose
@@ -83,6 +84,16 @@ class RecorderSettings:
     flush_tick: float = 0.5  # wall [s] between rerun batcher flushes
     grpc_port: int | None = None  # serve the stream on 127.0.0.1:grpc_port too (live view)
     web_port: int | None = None  # and the web viewer's page on 127.0.0.1:web_port (needs grpc_port)
+
+
+def subscriptions(robots: Sequence[str]) -> list[tuple[str, type[BaseModel]]]:
+    """The keys the recorder subscribes to, each with its message type: the topics the registry
+    lists it as reading (`*/scan`; per robot where a pattern would match another key too)."""
+    found: list[tuple[str, type[BaseModel]]] = []
+    for entry in registry.read_by(READER):
+        assert entry.message is not None  # a topic
+        found += [(rel, entry.message) for rel in registry.subscription(entry, robots)]
+    return found
 
 
 def _rgba(rgb: tuple[int, int, int], alpha: int = 255) -> tuple[int, int, int, int]:
@@ -230,15 +241,20 @@ class Recorder:
 
     def start(self) -> None:
         self.log_arena()
-        self.subscribe(keys.ALL_POSES_10HZ, RobotPose, self.on_pose)  # it draws at 5 Hz
-        self.subscribe(keys.SIM_TRUTH, SimTruth, self.on_truth)
-        self.subscribe(keys.ALL_PLANS, NavPlan, self.on_plan)
-        self.subscribe(keys.ALL_SCANS, LaserScan, self.on_scan)
-        for robot in world.robot_ids(self.settings.robots):  # not `*/items`: that matches world/items too
-            self.subscribe(keys.items(robot), ItemList, self.on_items)
-        self.subscribe(keys.ALL_CAMERAS, CameraFrame, self.on_camera)
-        self.subscribe(keys.ALL_STATES, FsmState, self.on_state)
-        self.subscribe(keys.ITEM_LOG, ItemLog, self.on_item_log)
+        # Each message type the registry has us read, drawn by its handler; a type read without
+        # a handler here fails at start (tests/test_mission_recorder.py checks both ways).
+        handlers: dict[type[BaseModel], Callable[[str, Any], None]] = {
+            RobotPose: self.on_pose,  # `{robot}/pose_10hz`: it draws at 5 Hz
+            SimTruth: self.on_truth,
+            NavPlan: self.on_plan,
+            LaserScan: self.on_scan,
+            ItemList: self.on_items,
+            CameraFrame: self.on_camera,
+            FsmState: self.on_state,
+            ItemLog: self.on_item_log,
+        }
+        for rel, message_type in subscriptions(world.robot_ids(self.settings.robots)):
+            self.subscribe(rel, message_type, handlers[message_type])
 
     # --- the arena -----------------------------------------------------------------------------
 
