@@ -10,9 +10,18 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+import numpy.typing as npt
+
 TWO_PI = 2.0 * math.pi
 
 
 def wrap(angle: float) -> float:
     """`angle` [rad] wrapped into [-pi, pi) (pi itself maps to -pi)."""
     return (angle + math.pi) % TWO_PI - math.pi
+
+
+def wrap_array(angles: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """`wrap` element by element: `angles` [rad] into [-pi, pi). numpy's remainder rounds as
+    Python's `%` does, so each element equals `wrap` of it bit for bit."""
+    return np.asarray(np.remainder(angles + math.pi, TWO_PI) - math.pi, dtype=np.float64)

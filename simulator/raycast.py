@@ -30,6 +30,7 @@ import numpy as np
 import numpy.typing as npt
 
 from bus_schema import world
+from bus_schema.angles import wrap
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.intp]
@@ -170,7 +171,7 @@ def _extent(o: tuple[float, float], boxes: Boxes, k: int) -> tuple[float, float,
         return None
     ref = math.atan2(-oy, -ox)  # towards the centre; seen from outside, the corners lie within pi
     rel = [
-        (math.atan2(u * s * hx + v * c * hy - oy, u * c * hx - v * s * hy - ox) - ref + math.pi) % (2.0 * math.pi) - math.pi
+        wrap(math.atan2(u * s * hx + v * c * hy - oy, u * c * hx - v * s * hy - ox) - ref)
         for u, v in ((1.0, 1.0), (1.0, -1.0), (-1.0, 1.0), (-1.0, -1.0))
     ]
     return ref, min(rel), max(rel)

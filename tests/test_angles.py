@@ -1,12 +1,13 @@
-"""The one angle wrap (bus_schema.angles) that the simulator and every service use."""
+"""The one angle wrap (bus_schema.angles) that the simulator and every service use, and its vector form."""
 
 from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
-from bus_schema.angles import wrap
+from bus_schema.angles import wrap, wrap_array
 
 
 class TestWrap:
@@ -42,6 +43,15 @@ class TestWrap:
 
         for module in (controller_geometry, nav_geometry, goal, kinematics):
             assert module.wrap is wrap
+
+
+class TestWrapArray:
+    def test_equals_wrap_bit_for_bit(self) -> None:
+        """Each element of the vector form equals `wrap` of it exactly, pi and -pi included."""
+        angles = np.concatenate([np.linspace(-20.0, 20.0, 4001), [math.pi, -math.pi, 3 * math.pi, 0.0]])
+        out = wrap_array(angles)
+        assert out.dtype == np.float64
+        assert [float(v) for v in out] == [wrap(float(a)) for a in angles]
 
 
 class TestItemBearing:

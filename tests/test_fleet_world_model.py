@@ -12,7 +12,7 @@ import pytest
 from bus_schema import world
 from bus_schema.messages import Colour, Item
 from services.mapping import camera
-from services.mapping.fusion import WorldModel, membership_centre, nearest_centre
+from services.mapping.fusion import WorldModel, fuse_estimates, membership_centre, nearest_centre
 from services.mapping.history import PoseHistory
 from simulator import detection
 from simulator.engine import SimConfig, Simulation
@@ -74,6 +74,19 @@ class TestPoseHistory:
         assert x == pytest.approx(0.05)
         assert abs(abs(yaw) - math.pi) < 0.01
         assert h.at(2.0) is None
+
+
+class TestFuseEstimates:
+    def test_equal_estimates_meet_halfway_with_half_the_covariance(self) -> None:
+        """Two estimates of equal covariance fuse to their midpoint with half that covariance."""
+        cov = np.diag([0.04, 0.01])
+        mean, fused = fuse_estimates(np.array([0.0, 0.0]), cov, np.array([1.0, 2.0]), cov)
+        assert mean == pytest.approx([0.5, 1.0]) and fused == pytest.approx(cov / 2)
+
+    def test_the_sharper_estimate_pulls_harder(self) -> None:
+        """An estimate nine times as certain moves the fused mean nine tenths of the way."""
+        mean, fused = fuse_estimates(np.zeros(2), np.eye(2) * 0.09, np.ones(2), np.eye(2) * 0.01)
+        assert mean == pytest.approx([0.9, 0.9]) and fused == pytest.approx(np.eye(2) * 0.009)
 
 
 class TestFusion:

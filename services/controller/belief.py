@@ -35,8 +35,8 @@ from services.controller.fleet_plan import ItemView
 from services.controller.fleet_types import TOP, FleetParams, Target
 from services.controller.strategy import Snapshot
 from services.mapping import camera
-from services.mapping.fusion import WorldModel
-from services.mapping.history import PoseHistory
+from services.mapping.fusion import WorldModel, fuse_estimates
+from services.mapping.history import PoseHistory, frame_pose
 
 Inputs = Mapping[str, tuple[str, type[BaseModel]]]
 Frame = list[tuple[camera.Measurement, Colour]]  # this robot's newest camera frame, measured
@@ -232,11 +232,8 @@ class Belief(ABC):
             if t.predicted:
                 t.x, t.y, t.cov, t.predicted = best.x, best.y, best.cov.copy(), False
             else:
-                info = np.linalg.inv(t.cov)
-                info_m = np.linalg.inv(best.cov)
-                cov = np.linalg.inv(info + info_m)
-                mean = cov @ (info @ np.array([t.x, t.y]) + info_m @ np.array([best.x, best.y]))
-                t.x, t.y, t.cov = float(mean[0]), float(mean[1]), cov
+                mean, t.cov = fuse_estimates(np.array([t.x, t.y]), t.cov, np.array([best.x, best.y]), best.cov)
+                t.x, t.y = float(mean[0]), float(mean[1])
             t.own_seen = self.frame_stamp
             moved = True
         elif self.fresh(now):
@@ -295,9 +292,9 @@ class SharedMapBelief(Belief):
         out: Frame = []
         keep: list[ItemList] = []
         for frame in self.pending_frames:
-            pose = self.history.at(frame.stamp, slack=0.0) if frame.stamp <= self.history.newest else None
+            pose, waits = frame_pose(self.history, frame.stamp, snap.now, wait=self.params.frame_wait)
             if pose is None:
-                if frame.stamp > self.history.newest and snap.now - frame.stamp < self.params.frame_wait:
+                if waits:
                     keep.append(frame)
                 continue
             self.local.observe(self.robot, frame.stamp, pose, frame.items, other_robots=self.others_xy(), f=self.focal_length)

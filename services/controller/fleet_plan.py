@@ -23,6 +23,7 @@ import numpy as np
 import numpy.typing as npt
 
 from bus_schema import world
+from bus_schema.angles import wrap_array
 from bus_schema.messages import Colour
 from services.mapping import camera
 from services.mapping.camera import Occlusion
@@ -297,7 +298,7 @@ class Explorer:
             weight = weight * focus
         gain = self.visible @ weight
         d = np.hypot(self._xy[:, 0] - pose[0], self._xy[:, 1] - pose[1])
-        turn = np.abs(np.remainder(self._yaw - pose[2] + math.pi, 2 * math.pi) - math.pi)
+        turn = np.abs(wrap_array(self._yaw - pose[2]))
         cost = p.start_cost + 2.0 + p.detour * d / p.speed + turn / 1.5
         score = gain / cost
         score[d < 0.3] *= 0.2  # standing still sees nothing new

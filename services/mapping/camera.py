@@ -19,6 +19,7 @@ import numpy as np
 import numpy.typing as npt
 
 from bus_schema import world
+from bus_schema.angles import wrap_array
 from bus_schema.messages import Item
 
 F64 = npt.NDArray[np.float64]
@@ -103,7 +104,7 @@ def in_view(
     edges, between `near` and `far` [m] from the camera (no occlusion test)."""
     dx, dy = x - cam[0], y - cam[1]
     d = np.hypot(dx, dy)
-    rel = np.abs(np.remainder(np.arctan2(dy, dx) - cam[2] + math.pi, 2 * math.pi) - math.pi)
+    rel = np.abs(wrap_array(np.arctan2(dy, dx) - cam[2]))
     return np.asarray((d >= near) & (d <= far) & (rel <= HALF_FOV - margin))
 
 

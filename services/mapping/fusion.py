@@ -70,6 +70,15 @@ def membership_centre(colour: Colour, x: float, y: float) -> tuple[float, float]
     return nearest_centre(None, x, y)
 
 
+def fuse_estimates(mean: F64, cov: F64, other_mean: F64, other_cov: F64) -> tuple[F64, F64]:
+    """The information filter's update: two independent Gaussian estimates (mean [m], 2 x 2
+    covariance [m^2]) of one point fused into one, as (mean, covariance)."""
+    info = np.linalg.inv(cov)
+    info_other = np.linalg.inv(other_cov)
+    fused_cov: F64 = np.linalg.inv(info + info_other)
+    return fused_cov @ (info @ mean + info_other @ other_mean), fused_cov
+
+
 @dataclass(frozen=True)
 class FusionParams:
     """gate: chi-square gate (2 dof, 99.9 %); max_gate: Euclidean cap on a match [m] (items of one
@@ -216,11 +225,7 @@ class WorldModel:
             track.predicted = False
             track.observations = 1
         else:
-            info = np.linalg.inv(track.cov)
-            info_m = np.linalg.inv(m.cov)
-            cov = np.linalg.inv(info + info_m)
-            track.mean = cov @ (info @ track.mean + info_m @ np.array([m.x, m.y]))
-            track.cov = cov
+            track.mean, track.cov = fuse_estimates(track.mean, track.cov, np.array([m.x, m.y]), m.cov)
             track.observations += 1
         track.last_seen = stamp
         track.updated = stamp
@@ -376,10 +381,7 @@ class WorldModel:
                 if b.track_id not in self.tracks or b.colour != a.colour:
                     continue
                 if math.hypot(a.x - b.x, a.y - b.y) < self.params.merge_distance:
-                    info = np.linalg.inv(a.cov) + np.linalg.inv(b.cov)
-                    cov = np.linalg.inv(info)
-                    a.mean = cov @ (np.linalg.inv(a.cov) @ a.mean + np.linalg.inv(b.cov) @ b.mean)
-                    a.cov = cov
+                    a.mean, a.cov = fuse_estimates(a.mean, a.cov, b.mean, b.cov)
                     a.observations += b.observations
                     a.last_seen = max(a.last_seen, b.last_seen)
                     if b.track_id in self.grants and a.track_id not in self.grants:

@@ -1,4 +1,5 @@
-"""A short pose history per robot, interpolated at a sensor's stamp (tf2's lookup at time t).
+"""A short pose history per robot, interpolated at a sensor's stamp (tf2's lookup at time t), and
+the rule by which a camera frame waits for the pose at its stamp.
 
 Detections are stamped when the camera saw them; the robot may turn at 1.8 rad/s, so using the
 newest pose instead of the pose at the stamp would throw an item 0.1 m off per metre of range.
@@ -54,3 +55,20 @@ class PoseHistory:
         u = 0.0 if t1 <= t0 else (stamp - t0) / (t1 - t0)
         da = math.remainder(a1 - a0, 2 * math.pi)
         return x0 + u * (x1 - x0), y0 + u * (y1 - y0), math.remainder(a0 + u * da, 2 * math.pi)
+
+
+def frame_pose(
+    history: PoseHistory, stamp: float, now: float, *, wait: float, late_slack: float = 0.0
+) -> tuple[tuple[float, float, float] | None, bool]:
+    """The pose for a camera frame stamped `stamp` [s], asked at `now` [s], as (pose, waits).
+
+    The pose comes through its own service and may trail the camera, so a frame newer than the
+    history waits for it while younger than `wait` [s]: (None, True). Otherwise the pose at the
+    stamp, else one within `late_slack` [s] of the history's ends, else (None, False): drop it.
+    """
+    pose = history.at(stamp, slack=0.0)
+    if pose is not None:
+        return pose, False
+    if history.newest < stamp and now - stamp < wait:
+        return None, True
+    return history.at(stamp, slack=late_slack), False

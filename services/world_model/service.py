@@ -31,7 +31,7 @@ from bus_schema.messages import (
     WorldItems,
 )
 from services.mapping.fusion import WorldModel
-from services.mapping.history import PoseHistory
+from services.mapping.history import PoseHistory, frame_pose
 
 log = logging.getLogger("auro.world_model")
 
@@ -80,11 +80,10 @@ class WorldModelService:
         self.pending[robot].append(msg)
         keep: list[ItemList] = []
         for frame in sorted(self.pending[robot], key=lambda m: m.stamp):
-            pose = self.poses[robot].at(frame.stamp, slack=0.0)
-            if pose is None and self.poses[robot].newest < frame.stamp and now - frame.stamp < POSE_WAIT:
+            pose, waits = frame_pose(self.poses[robot], frame.stamp, now, wait=POSE_WAIT, late_slack=0.05)
+            if waits:
                 keep.append(frame)
                 continue
-            pose = pose or self.poses[robot].at(frame.stamp, slack=0.05)
             if pose is None:
                 continue
             self.model.observe(robot, frame.stamp, pose, frame.items, other_robots=self._others(robot, frame.stamp))
