@@ -24,7 +24,7 @@ from bus_schema.messages import (
     SimTruth,
 )
 from services.controller.fleet import FleetStrategy
-from services.controller.fleet_plan import Explorer
+from services.controller.fleet_plan import Explorer, OptionKind
 from services.controller.oracle import OracleParams, OracleStrategy, TruthBelief, held_cluster, resolve_claims, truth_items
 from services.controller.strategy import Action, Event, Log, Publish, SendGoal, Snapshot, StrategyContext, load_strategy
 from services.mapping.fusion import Coverage
@@ -194,7 +194,7 @@ class TestOracleStrategy:
         h.items = [item(1, Colour.RED, -2.0, 0.0, cluster=0), item(2, Colour.BLUE, 2.0, 0.3, cluster=2)]
         h.run(int(PARAMS.claim_settle / 0.01) + 3)
         option = h.strategy.option
-        assert option is not None and option.kind == "UPGRADE" and option.ids == (1, 2)
+        assert option is not None and option.kind is OptionKind.UPGRADE and option.ids == (1, 2)
         # Holding the red (cluster 0): the held cluster comes from the truth.
         h.holding = 1
         h.items = [item(1, Colour.RED, -2.0, 0.0, cluster=0, held_by="robot1"), item(2, Colour.BLUE, 2.0, 0.3, cluster=2)]

@@ -13,6 +13,7 @@ from bus_schema.messages import Colour
 from services.controller.fleet_plan import (
     Explorer,
     ItemView,
+    OptionKind,
     PlanParams,
     drop_y,
     home_lane,
@@ -53,7 +54,7 @@ class TestAllocation:
         the blue then respawns in the red's cluster near home."""
         items = [item(1, Colour.RED, -2.0, 0.0), item(2, Colour.BLUE, 2.0, 0.0), item(3, Colour.BLUE, 2.0, 0.4)]
         best = options_free((-3.3, 0.0), items, 300.0, P)[0]
-        assert best.kind == "UPGRADE" and best.ids[0] == 1 and best.ids[1] in {2, 3}
+        assert best.kind is OptionKind.UPGRADE and best.ids[0] == 1 and best.ids[1] in {2, 3}
         assert best.reward > 15
 
     def test_the_upgrade_bonus_fades_with_time_and_saturation(self) -> None:
@@ -71,12 +72,12 @@ class TestAllocation:
         """Holding a red beside a blue, swapping beats driving the red home."""
         blue = item(2, Colour.BLUE, 1.0, 0.0)
         best = options_holding((0.7, 0.0), 5, Colour.RED, (-2.0, 0.0), [blue], remaining=300.0, rate=0.3, p=P)[0]
-        assert best.kind == "SWAP" and best.ids == (2,)
+        assert best.kind is OptionKind.SWAP and best.ids == (2,)
 
     def test_holding_the_dearest_colour_goes_home(self) -> None:
         """Nothing beats a held blue: no swap is ever proposed."""
         opts = options_holding((0.0, 0.0), 15, Colour.BLUE, None, [item(1, Colour.RED, 0.2, 0.0)], remaining=300.0, rate=0.3, p=P)
-        assert [o.kind for o in opts] == ["HOME"]
+        assert [o.kind for o in opts] == [OptionKind.HOME]
 
     def test_nothing_is_planned_that_cannot_finish_in_time(self) -> None:
         """A trip longer than the time left is not an option."""

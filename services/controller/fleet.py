@@ -32,9 +32,9 @@ from bus_schema.messages import ITEM_VALUES, Colour, NavState
 from services.controller import fleet_plan as fp
 from services.controller.belief import Belief, Claims, Frame, SharedMapBelief
 from services.controller.fleet_drive import Driver
-from services.controller.fleet_plan import HOME_GOAL_X, Explorer, Option
+from services.controller.fleet_plan import HOME_GOAL_X, Explorer, Option, OptionKind
 from services.controller.fleet_rules import first_prospector, further_look, look_again, stale_share, sweep_points
-from services.controller.fleet_types import TOP, FleetParams, Goal, GoalKind, OptionKind, Purpose, State, Target, Task
+from services.controller.fleet_types import TOP, FleetParams, Goal, GoalKind, Purpose, State, Target, Task
 from services.controller.strategy import Action, Log, Snapshot, Strategy, StrategyContext, Transition
 from services.mapping.fusion import Coverage, membership_centre
 

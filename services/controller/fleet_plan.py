@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from enum import StrEnum
 
 import numpy as np
 import numpy.typing as npt
@@ -69,12 +70,24 @@ class ItemView:
     predicted: bool = False
 
 
+class OptionKind(StrEnum):
+    """What an `Option` does (str-valued, so logs read as before): PICKUP ids[0]; UPGRADE: pick
+    ids[0], swap it for ids[1]; SWAP (holding): swap for ids[0]; HOME; PROSPECT (the fleet's own):
+    a cheap pickup to carry while looking for the dearest colour."""
+
+    PICKUP = "PICKUP"
+    UPGRADE = "UPGRADE"
+    SWAP = "SWAP"
+    HOME = "HOME"
+    PROSPECT = "PROSPECT"
+
+
 @dataclass(frozen=True)
 class Option:
-    """kind: PICKUP, UPGRADE (pick ids[0], swap it for ids[1]), SWAP (holding: swap for ids[0]) or
-    HOME; reward [points] (with any upgrade bonus); duration [s]; score: rate or profit."""
+    """kind: what it does; reward [points] (with any upgrade bonus); duration [s]; score: rate or
+    profit."""
 
-    kind: str
+    kind: OptionKind
     ids: tuple[int, ...]
     reward: float
     duration: float
@@ -129,7 +142,7 @@ def options_free(
     for i in items:
         t = legs[i.item_id] + to_home(i.x, i.y, p)
         if t < remaining:
-            out.append(Option("PICKUP", (i.item_id,), float(i.value), t, i.value / t))
+            out.append(Option(OptionKind.PICKUP, (i.item_id,), float(i.value), t, i.value / t))
     if upgrades:
         for j in items:
             if j.predicted:
@@ -141,7 +154,7 @@ def options_free(
                 if t >= remaining:
                     continue
                 reward = k.value + upgrade_bonus(j.cluster, k, j.value, items, remaining=remaining, duration=t, p=p)
-                out.append(Option("UPGRADE", (j.item_id, k.item_id), reward, t, reward / t))
+                out.append(Option(OptionKind.UPGRADE, (j.item_id, k.item_id), reward, t, reward / t))
     out.sort(key=lambda o: -o.score)
     return out
 
@@ -160,7 +173,7 @@ def options_holding(
     """Going home or swapping first, by reward minus `rate` [points/s] times duration, best first."""
     x, y = pose
     t_home = to_home(x, y, p)
-    out = [Option("HOME", (), float(held_value), t_home, held_value - rate * t_home)]
+    out = [Option(OptionKind.HOME, (), float(held_value), t_home, held_value - rate * t_home)]
     for k in items:
         if k.value <= held_value or k.colour == held_colour:
             continue
@@ -169,7 +182,7 @@ def options_holding(
             continue
         bonus = upgrade_bonus(held_cluster, k, held_value, items, remaining=remaining, duration=t, p=p) if held_cluster else 0.0
         reward = k.value + bonus
-        out.append(Option("SWAP", (k.item_id,), reward, t, reward - rate * t))
+        out.append(Option(OptionKind.SWAP, (k.item_id,), reward, t, reward - rate * t))
     out.sort(key=lambda o: -o.score)
     return out
 

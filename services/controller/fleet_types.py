@@ -41,17 +41,6 @@ class Purpose(StrEnum):
     SWAP = "swap"
 
 
-class OptionKind(StrEnum):
-    """The kinds of `fleet_plan.Option` (fleet_plan spells them as these strings), plus PROSPECT:
-    a cheap pickup to carry while looking for the dearest colour."""
-
-    PICKUP = "PICKUP"
-    UPGRADE = "UPGRADE"
-    SWAP = "SWAP"
-    HOME = "HOME"
-    PROSPECT = "PROSPECT"
-
-
 class Task(StrEnum):
     """FleetState.task: what this robot tells its peers it is doing (the FSM state's name when none of these)."""
 
