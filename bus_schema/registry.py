@@ -82,7 +82,7 @@ class Entry:
 
 _SIM = ("simulator",)
 _ALL = ("all",)
-_PARAMS = ("controller", "nav_planner", "pose", "random_goal")  # the processes with a params section
+_PARAMS = ("controller", "nav_planner", "pose", "random_goal", "world_model")  # the processes with a params section
 
 ENTRIES: tuple[Entry, ...] = (
     # --- world and sim ---------------------------------------------------------------------

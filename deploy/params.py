@@ -28,6 +28,7 @@ from services.controller import params as controller_params
 from services.nav_planner import params as nav_params
 from services.pose import params as pose_params
 from services.random_goal import params as goal_params
+from services.world_model import params as world_model_params
 
 ParamsError = bp.ParamsError
 PARAMS_ENV = bp.PARAMS_ENV
@@ -38,15 +39,22 @@ HEADER = """auro parameters: one section per service, one group per component, l
 Each value: [unit] inclusive range, `live` when `auro param set` may change it while a mission runs.
 Run with `auro up --params FILE`; a missing key keeps its default. Every robot's process of a
 service reads the same section (nav_planner-robot1, nav_planner-robot2, ...).
-Not covered yet: world_model, simulator, the seed and fleet strategies' own tunables."""
+controller: every strategy's numbers (fleet, fleet_plan and oracle for `--strategy fleet|oracle`,
+seed for `--strategy seed`), read once when the strategy is built, so none is live.
+Deliberately not parameters: the simulator's world (arena, obstacles, items and their rules,
+robot limits, sensors) is the fixed contract of DESIGN.md section 2, which every service relies
+on; the mission's own choices are `auro up` flags (--robots, --duration, --seed, --strategy,
+--no-obstacles, --odom-noise, --camera), and so is pacing (--speed, --lockstep; the simulator's
+--lag and --stall-timeout under `python -m simulator`)."""
 
 # section name -> (its model, a check that builds the service's dataclasses: ValueError when
 # values contradict each other, e.g. min_distance > max_distance)
 SECTIONS: dict[str, tuple[type[BaseModel], Callable[[BaseModel], object]]] = {
-    controller_params.SECTION: (controller_params.Section, lambda s: s),
+    controller_params.SECTION: (controller_params.Section, controller_params.tuning),
     nav_params.SECTION: (nav_params.Section, nav_params.navigator_params),
     pose_params.SECTION: (pose_params.Section, pose_params.localiser_params),
     goal_params.SECTION: (goal_params.Section, goal_params.goal_params),
+    world_model_params.SECTION: (world_model_params.Section, world_model_params.check),
 }
 _fields: dict[str, Any] = {name: (model, Field(default_factory=model)) for name, (model, _) in SECTIONS.items()}
 ParamsFile: type[BaseModel] = create_model("ParamsFile", __config__=bp.SECTION_CONFIG, **_fields)

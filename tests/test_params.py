@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import dataclasses
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -21,7 +22,11 @@ from bus_schema.messages import ParamGet, ParamReply, ParamSet, RandomGoalReply,
 from deploy import cli
 from deploy import params as dp
 from services.controller import params as controller_params
+from services.controller.fleet_types import FleetParams
+from services.controller.oracle import OracleParams
+from services.controller.seed import SeedParams
 from services.controller.service import ControllerSettings
+from services.mapping.fusion import FusionParams
 from services.nav.costmap import CostmapParams
 from services.nav.localiser import LocaliserParams
 from services.nav.navigator import NavigatorParams
@@ -29,6 +34,7 @@ from services.nav_planner import params as nav_params
 from services.pose import params as pose_params
 from services.random_goal import params as goal_params
 from services.random_goal.goal import GoalParams
+from services.world_model import params as world_model_params
 
 AURO = str(Path(sys.executable).parent / "auro")
 
@@ -48,7 +54,9 @@ class TestDefaults:
         assert pose_params.localiser_params(s["pose"]) == LocaliserParams()
         assert goal_params.goal_params(s["random_goal"]) == GoalParams()
         base = ControllerSettings("robot1")
-        assert controller_params.settings(base, s["controller"]) == base
+        tuning = (FleetParams(), OracleParams(), SeedParams())
+        assert controller_params.settings(base, s["controller"]) == dataclasses.replace(base, tuning=tuning)
+        assert world_model_params.check(s["world_model"]) == (FusionParams(), world_model_params.ServiceParams())
 
     def test_the_printed_file_loads_back_as_the_defaults(self, tmp_path: Path) -> None:
         """`auro params` output is valid YAML whose values are the defaults, float for float."""

@@ -168,6 +168,7 @@ class TestDerived:
         assert params == [
             "controller-robot1/param/get", "nav_planner-robot1/param/get", "pose-robot1/param/get",
             "controller-robot2/param/get", "nav_planner-robot2/param/get", "pose-robot2/param/get", "random_goal/param/get",
+            "world_model/param/get",
         ]  # fmt: skip
 
 

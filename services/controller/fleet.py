@@ -51,7 +51,7 @@ class FleetStrategy(Strategy):
         belief: Belief | None = None,
     ) -> None:  # fmt: skip
         super().__init__(ctx)
-        self.params = params or FleetParams()
+        self.params = params or ctx.tuned(FleetParams)
         self.belief = belief or self.belief_type(ctx.robot, self.params, focal_length=ctx.focal_length)
         self._state = State.WAIT
         cells = Coverage().centres()

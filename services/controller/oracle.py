@@ -184,8 +184,8 @@ class OracleStrategy(FleetStrategy):
         self, ctx: StrategyContext, params: FleetParams | None = None, *, oracle: OracleParams | None = None,
         explorer: Explorer | None = None,
     ) -> None:  # fmt: skip
-        p = params or FleetParams()
-        belief = TruthBelief(ctx.robot, p, focal_length=ctx.focal_length, oracle=oracle)
+        p = params or ctx.tuned(FleetParams)  # the fleet strategy's, from the same `controller.fleet` group
+        belief = TruthBelief(ctx.robot, p, focal_length=ctx.focal_length, oracle=oracle or ctx.tuned(OracleParams))
         super().__init__(ctx, p, explorer=explorer, belief=belief)
 
 

@@ -131,7 +131,7 @@ class SeedStrategy(Strategy):
 
     def __init__(self, ctx: StrategyContext, params: SeedParams | None = None) -> None:
         super().__init__(ctx)
-        self.params = params or SeedParams()
+        self.params = params or ctx.tuned(SeedParams)
         self._state = State.CHECK_ITEMS
         self.previous_value = 0  # value of the last failed item goal; 0 when none
         self.goal: _ActiveGoal | None = None

@@ -128,7 +128,8 @@ class ControllerSettings:
     after which robots go home; nav_timeout: cancel a goal after [s]; period: FSM step [s];
     query_timeout / goal_timeout: wall time [s] to wait for a service / navigator answer;
     state_period: FsmState heartbeat [s]; wake_period: the loop wakes at multiples of this [s]
-    and runs the ticks due since (one wake-up per navigation tick)."""
+    and runs the ticks due since (one wake-up per navigation tick); tuning: the strategies'
+    parameter dataclasses from the params file (`StrategyContext.tuning`; empty: their defaults)."""
 
     robot: str
     robots: int = 1
@@ -140,10 +141,25 @@ class ControllerSettings:
     goal_timeout: float = 2.0
     state_period: float = 1.0
     wake_period: float = 0.05
+    tuning: tuple[object, ...] = ()
 
     @property
     def process(self) -> str:
         return f"controller-{self.robot}"
+
+
+def build_strategy(settings: ControllerSettings, nonce: str | None = None) -> Strategy:
+    """The strategy `settings` names, on a context of its robot, fleet, timing and tuning (goal
+    ids carry `nonce`, by default a fresh random one)."""
+    ctx = StrategyContext(
+        settings.robot,
+        robots=settings.robots,
+        nonce=uuid.uuid4().hex[:6] if nonce is None else nonce,
+        return_time=settings.return_time,
+        nav_timeout=settings.nav_timeout,
+        tuning=settings.tuning,
+    )
+    return load_strategy(settings.strategy)(ctx)
 
 
 def holding_of(holders: ItemHolders | None, robot: str) -> bool | None:
@@ -168,19 +184,10 @@ class Controller:
         self.pose = StampedHistory(bus.latest(keys.pose(robot), RobotPose, inbox=self.inbox_raw))
         self.holders = StampedHistory(bus.latest(keys.ITEM_HOLDERS, ItemHolders, inbox=self.inbox_raw))
         self.nav = NavClient(bus, robot, goal_timeout=settings.goal_timeout, inbox=self.inbox_raw)
-        if strategy is None:
-            ctx = StrategyContext(
-                robot,
-                robots=settings.robots,
-                nonce=uuid.uuid4().hex[:6],
-                return_time=settings.return_time,
-                nav_timeout=settings.nav_timeout,
-            )
-            strategy = load_strategy(settings.strategy)(ctx)
-        self.strategy = strategy
+        self.strategy = build_strategy(settings) if strategy is None else strategy
         self.extras: dict[str, StampedHistory[BaseModel]] = {
             name: StampedHistory(bus.latest(key, msg_type, inbox=self.inbox_raw), strict=keys.tick_output(key))
-            for name, (key, msg_type) in type(strategy).extra_inputs.items()
+            for name, (key, msg_type) in type(self.strategy).extra_inputs.items()
         }
         self.goal_id: str | None = None  # the newest goal sent, for its feedback
         self.inbox: list[Event] = []

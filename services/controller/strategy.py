@@ -16,9 +16,9 @@ import importlib.util
 import itertools
 import logging
 from abc import ABC, abstractmethod
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import ClassVar
+from typing import ClassVar, TypeVar
 
 from pydantic import BaseModel
 
@@ -35,6 +35,8 @@ from bus_schema.messages import (
     RandomGoalRequest,
     RobotPose,
 )
+
+T = TypeVar("T")
 
 # --- events: what completed since the previous step ---------------------------------------
 
@@ -164,7 +166,9 @@ Action = QueryAssessment | QueryRandomGoal | SendGoal | CancelGoal | Transition 
 class StrategyContext:
     """What a strategy knows about itself and the mission: robot id, fleet size, camera focal
     length [px], the sim time [s] after which robots go home for good (the report's 300 s), the
-    navigation time [s] after which a goal is cancelled (the report's 30 s), and unique ids."""
+    navigation time [s] after which a goal is cancelled (the report's 30 s), unique ids, and
+    `tuning`: the strategies' parameter dataclasses as the params file set them (the controller
+    section's `fleet`, `seed`, ... groups; services/controller/params.py), at most one per type."""
 
     def __init__(
         self,
@@ -175,6 +179,7 @@ class StrategyContext:
         focal_length: float = world.FOCAL_LENGTH,
         return_time: float = 300.0,
         nav_timeout: float = 30.0,
+        tuning: Sequence[object] = (),
     ) -> None:
         self.robot = robot
         self.robots = robots
@@ -182,8 +187,16 @@ class StrategyContext:
         self.focal_length = focal_length
         self.return_time = return_time
         self.nav_timeout = nav_timeout
+        self.tuning = tuple(tuning)
         self._ids = itertools.count(1)
         self._requests = itertools.count(1)
+
+    def tuned(self, kind: type[T]) -> T:
+        """The `kind` parameters (a dataclass, e.g. FleetParams) from `tuning`, else its defaults."""
+        for t in self.tuning:
+            if isinstance(t, kind):
+                return t
+        return kind()
 
     def new_goal_id(self, tag: str = "") -> str:
         suffix = f"-{tag.lower()}" if tag else ""

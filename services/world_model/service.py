@@ -15,7 +15,9 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+
+from pydantic import BaseModel
 
 from bus_schema import keys, world
 from bus_schema.bus import Bus, Envelope, Inbox
@@ -30,22 +32,25 @@ from bus_schema.messages import (
     WorldItem,
     WorldItems,
 )
+from bus_schema.params import ParamServer
 from services.mapping.fusion import WorldModel
 from services.mapping.history import PoseHistory, frame_pose
+from services.world_model import params as wm_params
 
 log = logging.getLogger("auro.world_model")
 
 PERIOD = 0.1  # [sim s], the camera rate
-COVERAGE_PERIOD = 1.0  # [sim s]
-POSE_WAIT = 0.3  # a detection waits at most this long for the pose at its stamp [sim s]
-STATS_PERIOD = 30.0  # [sim s]
 
 
 @dataclass(frozen=True)
 class WorldModelSettings:
+    """robots: fleet size; strategy: the controllers' (anything but fleet idles); with_obstacles:
+    occlusion by the four obstacles; params: the `world_model` section, served and live."""
+
     robots: int
-    strategy: str = "fleet"
+    strategy: str = world.DEFAULT_STRATEGY
     with_obstacles: bool = True
+    params: ParamServer = field(default_factory=lambda: ParamServer(wm_params.SECTION, wm_params.Section()))
 
 
 class WorldModelService:
@@ -53,12 +58,20 @@ class WorldModelService:
         self.bus = bus
         self.settings = settings
         self.robots = world.robot_ids(settings.robots)
-        self.model = WorldModel(with_obstacles=settings.with_obstacles)
+        section = settings.params.current
+        self.model = WorldModel(wm_params.fusion_params(section), with_obstacles=settings.with_obstacles)
+        self.timing = wm_params.service_params(section)
+        settings.params.watch(self._retune)
         self.poses = {r: PoseHistory() for r in self.robots}
         self.pending: dict[str, list[ItemList]] = {r: [] for r in self.robots}
         self.holding: dict[str, tuple[bool, str | None]] = {}
         self.frames = 0
         self.events = 0
+
+    def _retune(self, section: BaseModel) -> None:
+        """A live parameter changed (param/set): each is read at its next use."""
+        self.model.params = wm_params.fusion_params(section)
+        self.timing = wm_params.service_params(section)
 
     def on_pose(self, robot: str, env: Envelope[RobotPose]) -> None:
         m = env.msg
@@ -80,7 +93,7 @@ class WorldModelService:
         self.pending[robot].append(msg)
         keep: list[ItemList] = []
         for frame in sorted(self.pending[robot], key=lambda m: m.stamp):
-            pose, waits = frame_pose(self.poses[robot], frame.stamp, now, wait=POSE_WAIT, late_slack=0.05)
+            pose, waits = frame_pose(self.poses[robot], frame.stamp, now, wait=self.timing.pose_wait, late_slack=0.05)
             if waits:
                 keep.append(frame)
                 continue
@@ -164,7 +177,7 @@ async def run_world_model(bus: Bus, settings: WorldModelSettings, stop: asyncio.
     log.info("world model up for %d robot(s); waiting for the clock", settings.robots)
     await clock.wait_started()
     next_coverage = 0.0
-    next_stats = STATS_PERIOD
+    next_stats = service.timing.stats_period
     later_states: list[FleetState] = []  # received, stamped at or after the present tick
     async for now in clock.every(PERIOD):
         if stop.is_set():
@@ -192,9 +205,9 @@ async def run_world_model(bus: Bus, settings: WorldModelSettings, stop: asyncio.
             msg = service.coverage_message(now)
             if msg is not None:
                 bus.publish(keys.WORLD_COVERAGE, msg)
-            next_coverage = now + COVERAGE_PERIOD
+            next_coverage = now + service.timing.coverage_period
         if now >= next_stats:
-            next_stats = now + STATS_PERIOD
+            next_stats = now + service.timing.stats_period
             tracks = service.model.snapshot()
             log.info("%d frames, %d events, %d tracks (%d predicted), %d grants", service.frames, service.events,
                      len(tracks), sum(t.predicted for t in tracks), len(service.model.grants))  # fmt: skip
