@@ -313,7 +313,7 @@ class Bus:
         self._tasks: set[asyncio.Task[None]] = set()
         self._closed = False
         self._ids = itertools.count()
-        # Samples handed to the loop, and whether a hand-over is already scheduled (see _hand_over).
+        # Samples handed to the loop, and whether a hand-over is already scheduled (see hand_over).
         self._pending: deque[tuple[Callable[[str, bytes], None], str, bytes]] = deque()
         self._scheduled = False
 
@@ -381,7 +381,9 @@ class Bus:
             on_payload, key, payload = pending.popleft()
             on_payload(key, payload)
 
-    def _hand_over(self, on_payload: Callable[[str, bytes], None]) -> Any:
+    def hand_over(self, on_payload: Callable[[str, bytes], None]) -> Any:
+        """A zenoh handler that runs `on_payload(key, payload)` on the loop for each sample, in
+        arrival order, with one loop wake-up for all the samples that arrive meanwhile."""
         loop = self.loop
         pending = self._pending
         loop_thread = threading.get_ident()  # a Bus is made on its loop's thread
@@ -412,7 +414,7 @@ class Bus:
         wake-up) until the owner drains it; `next()` then only returns after a drain."""
         sub = Latest(self, rel, message_type)
         if inbox is None:
-            sub._zsub = self.session.declare_subscriber(self.key(rel), self._hand_over(sub._on_payload))
+            sub._zsub = self.session.declare_subscriber(self.key(rel), self.hand_over(sub._on_payload))
         else:
             sub._zsub = self.session.declare_subscriber(self.key(rel), zenoh.handlers.RingChannel(INBOX_CAPACITY))
             inbox._add(sub)
@@ -427,7 +429,7 @@ class Bus:
         `publish_kept` publisher, and recovers samples missed while the router was away. With an
         `inbox`, samples reach the queue when the owner drains the inbox."""
         sub = Reliable(self, rel, message_type, maxsize)
-        handler = self._hand_over(sub._on_payload) if inbox is None else zenoh.handlers.RingChannel(maxsize)
+        handler = self.hand_over(sub._on_payload) if inbox is None else zenoh.handlers.RingChannel(maxsize)
         if history > 0:
             sub._zsub = zenoh.ext.declare_advanced_subscriber(
                 self.session,
@@ -459,7 +461,11 @@ class Bus:
             with contextlib.suppress(RuntimeError):
                 loop.call_soon_threadsafe(watch._on_token, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
 
-        watch._zsub = self.session.liveliness().declare_subscriber(self.key(rel), callback, history=True)
+        # Every zenoh callback here runs on zenoh's own thread (`indirect=False`): it only copies
+        # out and hands over to the loop. The default would run it on a Python thread of its
+        # own, one more thread hop (and, for a query, one more thread) per sample.
+        handler = zenoh.handlers.Callback(callback, indirect=False)
+        watch._zsub = self.session.liveliness().declare_subscriber(self.key(rel), handler, history=True)
         self._declared.append(watch)
         return watch
 
@@ -498,7 +504,7 @@ class Bus:
 
         self.session.get(
             self.key(rel),
-            zenoh.handlers.Callback(on_reply, on_drop),
+            zenoh.handlers.Callback(on_reply, on_drop, indirect=False),
             payload=encode(request),
             encoding=ENCODING,
             timeout=timeout,
@@ -538,7 +544,7 @@ class Bus:
             except RuntimeError:
                 pass
 
-        queryable = self.session.declare_queryable(self.key(rel), on_query)
+        queryable = self.session.declare_queryable(self.key(rel), zenoh.handlers.Callback(on_query, indirect=False))
         self._declared.append(queryable)
         return queryable
 

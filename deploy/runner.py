@@ -44,6 +44,12 @@ Role = Literal["router", "service", "simulator"]
 SIMULATOR = "simulator"
 ROUTER = "router"
 NODES_FILE = "nodes.json"  # in OUT: the runner's view of its processes (see the module doc)
+# zenoh's thread pools in every child (its own variable, RON): one receive worker and one app
+# worker instead of two each. Every process here is a small one whose samples all end on one
+# Python thread, so a second worker only adds wake-ups and context switches; on the 2-core
+# machine a 3-robot mission ran 4 to 11 % faster with this (4 interleaved pairs). A value the
+# user exported wins.
+ZENOH_RUNTIME = "(rx: (worker_threads: 1), app: (worker_threads: 1))"
 
 
 class RunnerError(Exception):
@@ -251,6 +257,7 @@ class Runner:
         env["AURO_ZENOH_CONNECT"] = f"tcp/127.0.0.1:{self.config.port}"
         env["AURO_NAMESPACE"] = self.config.namespace
         env["PYTHONUNBUFFERED"] = "1"
+        env.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)
         return env
 
     # --- processes ------------------------------------------------------------------------

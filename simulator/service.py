@@ -351,24 +351,19 @@ class Every:
 class OrderedInbox:
     """cmd_vel and pace acks through ONE zenoh subscriber, so they keep their send order.
 
-    zenoh-python runs each subscriber's callback on its own thread, so a command and the pace
-    ack a driver sends right after it can reach the event loop in either order through two
-    subscriptions, and the clock would then step past the command's stamp before applying it.
-    One subscription on `*/*` (remote origin only: not our own odom, scans and truth) keeps
-    the order; other keys that match are discarded by name before any decoding.
+    A command and the pace ack a driver sends right after it must reach the event loop in that
+    order, or the clock would step past the command's stamp before applying it. One subscription
+    on `*/*` (remote origin only: not our own odom, scans and truth), handed over on zenoh's
+    thread in arrival order (`Bus.hand_over`), keeps it; other keys that match are discarded by
+    name before any decoding.
     """
 
     def __init__(self, bus: Bus, sim: Simulation, acks: dict[str, float], wake: asyncio.Event) -> None:
         self.bus, self.sim, self.acks, self.wake = bus, sim, acks, wake
         self._robots = set(sim.robot_ids)
-        loop = bus.loop
-
-        def callback(sample: zenoh.Sample) -> None:
-            # zenoh thread: copy out and hand over, nothing more (the loop may be closing).
-            with contextlib.suppress(RuntimeError):
-                loop.call_soon_threadsafe(self._on_payload, str(sample.key_expr), sample.payload.to_bytes())
-
-        self._sub = bus.session.declare_subscriber(bus.key("*/*"), callback, allowed_origin=zenoh.Locality.REMOTE)
+        # Handed over on zenoh's thread in arrival order, one loop wake-up per burst.
+        handler = bus.hand_over(self._on_payload)
+        self._sub = bus.session.declare_subscriber(bus.key("*/*"), handler, allowed_origin=zenoh.Locality.REMOTE)
 
     def close(self) -> None:
         with contextlib.suppress(Exception):
