@@ -69,6 +69,9 @@ LIDAR_RANGE = (0.12, 3.5)  # [m]
 LIDAR_RATE = 5.0  # [Hz]
 
 MAX_ROBOTS = 3
+# The controller strategy a mission runs unless told: `auro up`, every bench command, chaos, fuzz,
+# the controller and the world model default to it.
+DEFAULT_STRATEGY = "fleet"
 
 START_POSES: dict[int, tuple[tuple[float, float, float], ...]] = {
     1: ((-3.5, 0.0, 0.0),),

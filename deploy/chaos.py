@@ -44,7 +44,7 @@ from typing import Any
 from bus_schema import keys
 from bus_schema.bus import Alive, Bus, Envelope, QueryError, QueryTimeout, Reliable
 from bus_schema.messages import FleetState, ItemLog, ItemLogHistory, ItemLogHistoryRequest, SimTruth, WorldItems
-from bus_schema.world import ITEM_RULE_PERIOD, MAX_ROBOTS, robot_ids
+from bus_schema.world import DEFAULT_STRATEGY, ITEM_RULE_PERIOD, MAX_ROBOTS, robot_ids
 from bus_schema.zconfig import DEFAULT_PORT
 from bus_schema.zconfig import port as _port
 from deploy import procfile
@@ -59,7 +59,6 @@ log = logging.getLogger("auro.chaos")
 
 RECOVERY_TIMEOUT = 60.0  # [s] wall for a killed process to be back on the bus before moving on
 POLL = 0.02  # [s] wall between looks at sim time
-DEFAULT_STRATEGY = "fleet"  # as `auro up`
 # [sim s] after a victim is back on the bus, within which a double claim is put down to the
 # restart: the controller's map_stale (1.5 s) and claim_timeout (1 s) plus a state period, with
 # room for a restarted world model's first grants.

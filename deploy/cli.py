@@ -26,7 +26,7 @@ from rich.logging import RichHandler
 from bus_schema import keys
 from bus_schema.bus import Bus
 from bus_schema.messages import Clock, EStop, EStopState
-from bus_schema.world import MAX_ROBOTS, occupancy_grid, robot_ids
+from bus_schema.world import DEFAULT_STRATEGY, MAX_ROBOTS, occupancy_grid, robot_ids
 from bus_schema.zconfig import DEFAULT_PORT, env_namespace, mission_client
 from bus_schema.zconfig import port as _port
 from deploy import bag, bagger, compose, hosts, introspect, procfile, referee, replay
@@ -75,7 +75,7 @@ def _register_up(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     p.add_argument("--out", type=Path, default=Path("out"), help="output folder (default %(default)s)")
     p.add_argument("--camera", choices=CAMERAS, default="fast", help="camera mode: fast or render (default %(default)s)")
     p.add_argument(
-        "--strategy", type=_word, default="fleet", help="fleet, seed (the report's) or oracle (default %(default)s)"
+        "--strategy", type=_word, default=DEFAULT_STRATEGY, help="fleet, seed (the report's) or oracle (default %(default)s)"
     )
     p.add_argument("--no-obstacles", action="store_true", help="remove the four static obstacles")
     p.add_argument("--odom-noise", type=_non_negative, default=None, help="odometry noise for the simulator (default: its own)")

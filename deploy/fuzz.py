@@ -71,7 +71,7 @@ from bus_schema.messages import (
     SimTruth,
     Twist,
 )
-from bus_schema.world import MAX_ROBOTS, robot_ids
+from bus_schema.world import DEFAULT_STRATEGY, MAX_ROBOTS, robot_ids
 from bus_schema.zconfig import DEFAULT_PORT
 from deploy.argtypes import count, positive_seconds
 
@@ -664,7 +664,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--duration", type=positive_seconds, default=120.0, help="mission length [sim s] (default %(default)g)")
     p.add_argument("--seed", type=int, default=0, help="item placement and corpus seed (default %(default)s)")
     p.add_argument("--speed", default="max", help="real-time factor or max, as `auro up` (default %(default)s)")
-    p.add_argument("--strategy", default="fleet", help="controller strategy, as `auro up` (default %(default)s)")
+    p.add_argument("--strategy", default=DEFAULT_STRATEGY, help="controller strategy, as `auro up` (default %(default)s)")
     p.add_argument("--rounds", type=count(1, 10**4), default=20, help="bursts spread over the mission (default %(default)s)")
     p.add_argument(
         "--corpus", type=count(1, 10**6), default=1000, help="distinct draws per message type and kind (default %(default)s)"

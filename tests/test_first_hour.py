@@ -20,6 +20,7 @@ from test_bench_results import write_run
 from bus_schema import keys, registry
 from bus_schema.bus import Bus
 from bus_schema.messages import Clock, EStopState
+from bus_schema.world import DEFAULT_STRATEGY
 from deploy import cli, introspect
 from deploy.bench import launch, plot, results
 from deploy.progress import MissionMonitor, PlainDisplay, watch_commands
@@ -35,11 +36,21 @@ class TestBenchDefaults:
     def test_every_bench_command_defaults_to_auro_ups_strategy(self) -> None:
         """bench mission, speed and speed-check run `auro up`'s default strategy (fleet) unless told."""
         up = _defaults(["up"]).strategy
-        assert up == launch.DEFAULT_STRATEGY == "fleet"
+        assert up == DEFAULT_STRATEGY == "fleet"
         assert _defaults(["bench", "mission"]).strategy == [up]
         assert _defaults(["bench", "speed"]).strategy == up
         assert _defaults(["bench", "speed-check"]).strategy == up
         assert launch.MissionSpec("x", Path("/o"), 1, 0, 10.0).strategy == up
+
+    def test_every_process_and_command_defaults_to_the_one_default(self) -> None:
+        """chaos, fuzz, bench profile, the controller and the world model default to
+        bus_schema.world.DEFAULT_STRATEGY, as `auro up` does."""
+        from services.controller.service import ControllerSettings  # noqa: PLC0415
+        from services.world_model.service import WorldModelSettings  # noqa: PLC0415
+
+        for command in (["chaos"], ["fuzz"], ["bench", "profile"]):
+            assert _defaults(command).strategy == DEFAULT_STRATEGY, command
+        assert ControllerSettings.strategy == WorldModelSettings.strategy == DEFAULT_STRATEGY
 
 
 class TestBenchReport:

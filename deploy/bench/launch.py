@@ -26,12 +26,11 @@ from typing import IO, Any
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
 
+from bus_schema.world import DEFAULT_STRATEGY
 from deploy.runner import port_free
 
 log = logging.getLogger("auro.bench")
 
-# The strategy every bench command runs by default: `auro up`'s default (tests/test_first_hour.py checks they agree).
-DEFAULT_STRATEGY = "fleet"
 STOP_GRACE = 20.0  # [s] wall for `auro up` to stop its mission after SIGTERM
 
 

@@ -16,6 +16,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from bus_schema.world import DEFAULT_STRATEGY
 from deploy import argtypes as a
 from deploy.bench import launch, plot, results
 from deploy.bench.launch import MissionSpec
@@ -99,8 +100,8 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument("--runs", type=a.count(1, 1000), default=None, help="runs per configuration (default 5, or one per --seeds)")
     p.add_argument("--seeds", type=a.seed_list, default=None, help=f"explicit seeds (default {DEFAULT_SEED_BASE}, 101, ...)")
     p.add_argument("--duration", type=a.positive_seconds, default=300.0, help="mission length [sim s] (default %(default)g)")
-    p.add_argument("--strategy", type=a.word_list, default=[launch.DEFAULT_STRATEGY],
-                   help=f"strategies, e.g. seed,fleet,oracle (default {launch.DEFAULT_STRATEGY}, as auro up)")
+    p.add_argument("--strategy", type=a.word_list, default=[DEFAULT_STRATEGY],
+                   help=f"strategies, e.g. seed,fleet,oracle (default {DEFAULT_STRATEGY}, as auro up)")
     p.add_argument("--jobs", type=a.count(1, 64), default=1, help="missions at once (default %(default)s)")
     p.add_argument("--speed", type=a.speed, default="max", help="target real-time factor, or max (default %(default)s)")
     p.add_argument("--camera", choices=a.CAMERAS, default="fast", help="camera mode (default %(default)s)")

@@ -33,7 +33,7 @@ import zenoh
 from bus_schema import keys
 from bus_schema.codec import DecodeError, decode
 from bus_schema.messages import Clock
-from bus_schema.world import MAX_ROBOTS
+from bus_schema.world import DEFAULT_STRATEGY, MAX_ROBOTS
 from bus_schema.zconfig import build_config, env_namespace, mission_client
 from deploy import argtypes as a
 from deploy import cli
@@ -673,7 +673,7 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument("--duration", type=a.positive_seconds, default=60.0, help="mission length [sim s] (default %(default)g)")
     p.add_argument("--seed", type=int, default=0, help="item placement seed (default %(default)s)")
     p.add_argument("--camera", choices=a.CAMERAS, default="fast", help="camera mode (default %(default)s)")
-    p.add_argument("--strategy", default=launch.DEFAULT_STRATEGY, help="controller strategy (default %(default)s, as auro up)")
+    p.add_argument("--strategy", default=DEFAULT_STRATEGY, help="controller strategy (default %(default)s, as auro up)")
     p.add_argument("--speed", type=a.speed, default="max", help="target real-time factor, or max (default %(default)s)")
     p.add_argument(
         "--up-args",

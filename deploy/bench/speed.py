@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from bus_schema.world import DEFAULT_STRATEGY
 from deploy import argtypes as a
 from deploy.bench import launch, probe
 from deploy.bench.launch import MissionSpec, PortPool
@@ -34,7 +35,7 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument("--camera", type=a.camera_list, default=["fast", "render"], help="camera modes (default fast,render)")
     p.add_argument("--duration", type=a.positive_seconds, default=60.0, help="sim seconds per mission (default %(default)g)")
     p.add_argument("--seed", type=int, default=100, help="item placement seed (default %(default)s)")
-    p.add_argument("--strategy", default=launch.DEFAULT_STRATEGY, help="controller strategy (default %(default)s, as auro up)")
+    p.add_argument("--strategy", default=DEFAULT_STRATEGY, help="controller strategy (default %(default)s, as auro up)")
     p.add_argument("--no-probe", action="store_true", help="skip the bus measurements")
     p.add_argument("--out", type=Path, default=Path("out/speed"), help="output folder (default %(default)s)")
     p.set_defaults(func=cmd_speed, subparser=p)

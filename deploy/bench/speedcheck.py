@@ -22,6 +22,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from bus_schema.world import DEFAULT_STRATEGY
 from deploy import argtypes as a
 from deploy import procfile
 from deploy.bench import launch, probe
@@ -111,7 +112,7 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument("--duration", type=a.positive_seconds, default=120.0, help="sim seconds (default %(default)g)")
     p.add_argument("--seed", type=int, default=0, help="item placement seed (default %(default)s)")
     p.add_argument("--robots", type=a.count(1, 3), default=1, help="fleet size (default %(default)s)")
-    p.add_argument("--strategy", default=launch.DEFAULT_STRATEGY, help="controller strategy (default %(default)s, as auro up)")
+    p.add_argument("--strategy", default=DEFAULT_STRATEGY, help="controller strategy (default %(default)s, as auro up)")
     p.add_argument(
         "--slow-speed", type=a.finite_speed, default=None,
         help=f"the finite speed (default 1, or 4 when --duration exceeds {LONG_MISSION:g} s)",
