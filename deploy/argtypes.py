@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import re
 
 from bus_schema.world import MAX_ROBOTS
 
@@ -49,6 +50,13 @@ def camera_list(text: str) -> list[str]:
         if part not in CAMERAS:
             raise argparse.ArgumentTypeError(f"camera modes are {', '.join(CAMERAS)}; got {part!r}")
     return parts
+
+
+def word(text: str) -> str:
+    """One word of 1 to 32 letters, digits, _ or - (a strategy, host or file stem name)."""
+    if not re.match(r"^[A-Za-z0-9_\-]{1,32}$", text):
+        raise argparse.ArgumentTypeError(f"must be one word of letters, digits, _ or -, got {text!r}")
+    return text
 
 
 def word_list(text: str) -> list[str]:

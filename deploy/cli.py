@@ -12,7 +12,6 @@ import dataclasses
 import json
 import logging
 import os
-import re
 import signal
 import sys
 import uuid
@@ -26,16 +25,13 @@ from rich.logging import RichHandler
 from bus_schema import keys
 from bus_schema.bus import Bus
 from bus_schema.messages import Clock, EStop, EStopState
-from bus_schema.world import DEFAULT_STRATEGY, MAX_ROBOTS, occupancy_grid, robot_ids
+from bus_schema.world import occupancy_grid, robot_ids
 from bus_schema.zconfig import DEFAULT_PORT, env_namespace, mission_client
 from bus_schema.zconfig import port as _port
-from deploy import bag, bagger, compose, hosts, introspect, procfile, referee, replay
+from deploy import bag, bagger, compose, hosts, introspect, procfile, referee, replay, up_args
 from deploy import params as params_file
-from deploy.argtypes import CAMERAS, positive_wall_seconds
-from deploy.argtypes import non_negative as _non_negative
 from deploy.argtypes import positive_seconds as _positive_seconds
-from deploy.argtypes import robots as _robots
-from deploy.argtypes import speed as _speed
+from deploy.argtypes import word
 from deploy.outputs import EXIT_ON_SIGNAL, build_summary, clean_outputs, writable_dir_problem
 from deploy.progress import MissionMonitor, PlainDisplay, RichDisplay, show, watch_commands
 from deploy.runner import SIMULATOR, Runner, RunnerConfig, RunResult, port_free, port_listening
@@ -48,17 +44,6 @@ log = logging.getLogger("auro.cli")
 Command = Callable[[argparse.Namespace, argparse.ArgumentParser], int]
 
 
-# --- value parsing (argparse `type=` functions raise ArgumentTypeError with the reason) ---------
-
-
-
-
-def _word(text: str) -> str:
-    if not re.match(r"^[A-Za-z0-9_\-]{1,32}$", text):
-        raise argparse.ArgumentTypeError(f"must be one word of letters, digits, _ or -, got {text!r}")
-    return text
-
-
 # --- auro up -----------------------------------------------------------------------------
 
 
@@ -68,45 +53,7 @@ def _register_up(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
         help="run a mission: router, services, simulator; writes log.csv, recording.rrd, summary.json",
         description="Run a mission: the zenoh router, every service of the Procfile, then the simulator.",
     )
-    p.add_argument("--robots", type=_robots, default=1, help=f"fleet size 1..{MAX_ROBOTS} (default %(default)s)")
-    p.add_argument("--duration", type=_positive_seconds, default=300.0, help="mission length [sim s] (default %(default)g)")
-    p.add_argument("--seed", type=int, default=0, help="item placement seed (default %(default)s)")
-    p.add_argument("--speed", type=_speed, default="max", help="target real-time factor, or max (default %(default)s)")
-    p.add_argument("--out", type=Path, default=Path("out"), help="output folder (default %(default)s)")
-    p.add_argument("--camera", choices=CAMERAS, default="fast", help="camera mode: fast or render (default %(default)s)")
-    p.add_argument(
-        "--strategy", type=_word, default=DEFAULT_STRATEGY, help="fleet, seed (the report's) or oracle (default %(default)s)"
-    )
-    p.add_argument("--no-obstacles", action="store_true", help="remove the four static obstacles")
-    p.add_argument("--odom-noise", type=_non_negative, default=None, help="odometry noise for the simulator (default: its own)")
-    p.add_argument(
-        "--lockstep",
-        action="store_true",
-        help="exact lock step: the simulator never runs ahead of the robots' loops (repeatable runs, about 40%% slower)",
-    )
-    p.add_argument("--bag", action="store_true", help="record every sample on the bus to OUT/bus.mcap (auro bag, auro replay)")
-    p.add_argument(
-        "--view", action="store_true", help="serve rerun's web viewer on 127.0.0.1, streaming the mission live (prints its URL)"
-    )
-    p.add_argument(
-        "--compose",
-        action="store_true",
-        help="run each robot's controller, pose and nav planner in one process, and the light services in one "
-        "(deploy/compose.py); default: one process per service",
-    )
-    p.add_argument("--params", type=Path, metavar="FILE", help="parameters file (see `auro params`); default: built in")
-    p.add_argument("--port", type=_port, default=DEFAULT_PORT, help="router port on 127.0.0.1 (default %(default)s)")
-    p.add_argument("--secure", action="store_true", help="TLS, a user and password per process, access control (deploy/hosts.py)")
-    p.add_argument("--host", type=_word, help="run only this host's share: sim, robot1, ... (deploy/hosts.py)")
-    p.add_argument("--connect", metavar="ENDPOINT", help="with --host: the sim router's endpoint, e.g. tls/10.0.0.5:7447")
-    p.add_argument("--secure-dir", type=Path, metavar="DIR", help="with --secure: credentials to use (a sim host's OUT/secure)")
-    p.add_argument("--procfile", type=Path, default=procfile.DEFAULT_PROCFILE, help="Procfile to run (default: deploy/Procfile)")
-    p.add_argument(
-        "--ready-timeout",
-        type=positive_wall_seconds,
-        default=90.0,
-        help="wall seconds for services to come up (default %(default)g)",
-    )
+    up_args.add_arguments(p)
     p.set_defaults(func=cmd_up, subparser=p)
 
 
@@ -282,7 +229,7 @@ def _register_estop(sub: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     p = sub.add_parser("estop", help="engage or release the emergency stop of a running mission")
     p.add_argument("state", choices=("on", "off"), help="on engages, off releases")
     p.add_argument("--port", type=_port, default=DEFAULT_PORT, help="router port on 127.0.0.1 (default %(default)s)")
-    p.add_argument("--source", type=_word, default="cli", help="who engages it (default %(default)s)")
+    p.add_argument("--source", type=word, default="cli", help="who engages it (default %(default)s)")
     p.add_argument("--timeout", type=_positive_seconds, default=ESTOP_TIMEOUT,
                    help="wall seconds to wait for the simulator's acknowledgement (default %(default)s)")
     p.set_defaults(func=cmd_estop, subparser=p)
@@ -370,7 +317,7 @@ def _register_map(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     p = sub.add_parser("map", help="export the occupancy map as a ROS map_server PGM + YAML")
     p.add_argument("dir", type=Path, help="folder to write map.pgm and map.yaml into")
     p.add_argument("--no-obstacles", action="store_true", help="the map without the four static obstacles")
-    p.add_argument("--name", type=_word, default="map", help="file name stem (default %(default)s)")
+    p.add_argument("--name", type=word, default="map", help="file name stem (default %(default)s)")
     p.set_defaults(func=cmd_map, subparser=p)
 
 

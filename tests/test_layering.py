@@ -3,6 +3,7 @@ other, and nothing that `auro` loads for a subcommand imports `deploy.cli` back 
 
 from __future__ import annotations
 
+import argparse
 import ast
 from pathlib import Path
 
@@ -57,3 +58,18 @@ class TestLayering:
         """No module under simulator/ imports services."""
         for path in sources("simulator"):
             assert not under(imported(path), "services"), path.relative_to(ROOT)
+
+    def test_bench_and_chaos_never_import_the_cli(self) -> None:
+        """No module under deploy/bench/ nor deploy/chaos.py imports deploy.cli, which imports
+        them (their shared helpers live in argtypes, outputs and up_args)."""
+        for path in sources("deploy/bench", "deploy/chaos.py"):
+            assert not under(imported(path), "deploy.cli"), path.relative_to(ROOT)
+
+    def test_the_up_flags_parse_as_auro_up_does(self) -> None:
+        """`auro up`'s parser is up_args' flags: the same flags with the same defaults."""
+        from deploy import cli, up_args  # noqa: PLC0415
+
+        alone = argparse.ArgumentParser()
+        up_args.add_arguments(alone)
+        up = vars(cli.build_parser().parse_args(["up"]))
+        assert {k: up[k] for k in vars(alone.parse_args([]))} == vars(alone.parse_args([]))

@@ -26,7 +26,7 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, cast
+from typing import Any
 
 import zenoh
 
@@ -36,7 +36,7 @@ from bus_schema.messages import Clock
 from bus_schema.world import DEFAULT_STRATEGY, MAX_ROBOTS
 from bus_schema.zconfig import build_config, env_namespace, mission_client
 from deploy import argtypes as a
-from deploy import cli
+from deploy import up_args
 from deploy.bench import launch, probe
 from deploy.bench.latency import QUERY_PERIOD, QueryProbe, percentiles
 from deploy.bench.launch import MissionSpec
@@ -627,7 +627,7 @@ class _Refused(Exception):
 
 
 class _Checker(argparse.ArgumentParser):
-    """The `auro` command line with errors raised instead of printed, to check --up-args."""
+    """The `auro up` flags (deploy.up_args) with errors raised instead of printed, to check --up-args."""
 
     def error(self, message: str) -> Any:
         raise _Refused(message)
@@ -642,15 +642,13 @@ def check_up_args(text: str, trailing: Sequence[str], spec: MissionSpec) -> list
     except ValueError as exc:
         raise ValueError(f"--up-args: {exc}") from None
     text = shlex.join(extra)
-    checker = _Checker(prog="auro")
-    sub = checker.add_subparsers(dest="command", required=True)
-    for register in cli.COMMANDS:
-        register(cast("argparse._SubParsersAction[argparse.ArgumentParser]", sub))
+    checker = _Checker(prog="auro up")
+    up_args.add_arguments(checker)
     for port in (1, 2):  # two stand-ins for the port picked later: any --port in `extra` changes one
         own = spec.argv(port)[4:]  # after `python -m deploy.cli up`
         try:
-            base = checker.parse_args(["up", *own])
-            both = checker.parse_args(["up", *own, *extra])
+            base = checker.parse_args(own)
+            both = checker.parse_args([*own, *extra])
         except _Refused as exc:
             raise ValueError(f"auro up flags {text!r}: auro up: {exc}") from None
         for flag in OWN_FLAGS:
