@@ -122,12 +122,16 @@ def upgrade_bonus(
     remaining: float,
     duration: float,
     p: PlanParams,
+    trips: Sequence[float] | None = None,
 ) -> float:
-    """Future saving [points] of moving `dear`'s membership to `cheap_cluster` by a swap."""
+    """Future saving [points] of moving `dear`'s membership to `cheap_cluster` by a swap.
+    `trips`: `round_trip` of each of `items`, in order, when the caller has them already."""
     near, far = round_trip(cheap_cluster, p), round_trip(dear.cluster, p)
     if near >= far or remaining < duration + near:
         return 0.0
-    already = sum(1 for i in items if i.value >= dear.value and round_trip(i.cluster, p) <= near * 1.05)
+    if trips is None:
+        trips = [round_trip(i.cluster, p) for i in items]
+    already = sum(1 for i, trip in zip(items, trips, strict=True) if i.value >= dear.value and trip <= near * 1.05)
     weight = p.upgrade_weight * (0.25 if already >= p.saturation else 1.0)
     return weight * (dear.value - cheap_value) * (1.0 - near / far)
 
@@ -144,6 +148,7 @@ def options_free(
         if t < remaining:
             out.append(Option(OptionKind.PICKUP, (i.item_id,), float(i.value), t, i.value / t))
     if upgrades:
+        trips = [round_trip(i.cluster, p) for i in items]
         for j in items:
             if j.predicted:
                 continue
@@ -153,7 +158,8 @@ def options_free(
                 t = legs[j.item_id] + travel(j.x, j.y, k.x, k.y, p) + _extra(k, p) + to_home(k.x, k.y, p)
                 if t >= remaining:
                     continue
-                reward = k.value + upgrade_bonus(j.cluster, k, j.value, items, remaining=remaining, duration=t, p=p)
+                bonus = upgrade_bonus(j.cluster, k, j.value, items, remaining=remaining, duration=t, p=p, trips=trips)
+                reward = k.value + bonus
                 out.append(Option(OptionKind.UPGRADE, (j.item_id, k.item_id), reward, t, reward / t))
     out.sort(key=lambda o: -o.score)
     return out
@@ -174,13 +180,18 @@ def options_holding(
     x, y = pose
     t_home = to_home(x, y, p)
     out = [Option(OptionKind.HOME, (), float(held_value), t_home, held_value - rate * t_home)]
+    trips = [round_trip(i.cluster, p) for i in items] if held_cluster else None
     for k in items:
         if k.value <= held_value or k.colour == held_colour:
             continue
         t = travel(x, y, k.x, k.y, p) + _extra(k, p) + to_home(k.x, k.y, p)
         if t >= remaining:
             continue
-        bonus = upgrade_bonus(held_cluster, k, held_value, items, remaining=remaining, duration=t, p=p) if held_cluster else 0.0
+        bonus = (
+            upgrade_bonus(held_cluster, k, held_value, items, remaining=remaining, duration=t, p=p, trips=trips)
+            if held_cluster
+            else 0.0
+        )
         reward = k.value + bonus
         out.append(Option(OptionKind.SWAP, (k.item_id,), reward, t, reward - rate * t))
     out.sort(key=lambda o: -o.score)

@@ -96,12 +96,13 @@ def in_view(
     x: F64,
     y: F64,
     *,
-    margin: float = 0.0,
-    near: float = RELIABLE_RANGE[0],
-    far: float = RELIABLE_RANGE[1],
+    margin: float | F64 = 0.0,
+    near: float | F64 = RELIABLE_RANGE[0],
+    far: float | F64 = RELIABLE_RANGE[1],
 ) -> npt.NDArray[np.bool_]:
     """Which points lie in the camera's horizontal field of view, `margin` [rad] inside its
-    edges, between `near` and `far` [m] from the camera (no occlusion test)."""
+    edges, between `near` and `far` [m] from the camera (no occlusion test). Each bound is one
+    number for all points or one per point."""
     dx, dy = x - cam[0], y - cam[1]
     d = np.hypot(dx, dy)
     rel = np.abs(wrap_array(np.arctan2(dy, dx) - cam[2]))

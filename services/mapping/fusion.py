@@ -316,15 +316,16 @@ class WorldModel:
         d = np.hypot(xs - cam[0], ys - cam[1])
         # Keep the whole disc off the image border: its angular radius plus a little.
         margin = np.arcsin(np.minimum(1.0, camera.ITEM_RADIUS / np.maximum(d, 0.1))) + 0.04
+        # A predicted respawn is looked for over a band around its guess: its whole gate disc
+        # off the image border, and nearer and farther limits shrunk by the gate.
         ghost_r = p.ghost_gate * 0.75
-        view = np.array([
-            bool(camera.in_view(cam, xs[i : i + 1], ys[i : i + 1], margin=float(margin[i]), far=p.miss_range)[0])
-            if not t.predicted
-            else bool(camera.in_view(cam, xs[i : i + 1], ys[i : i + 1],
-                                     margin=math.asin(min(1.0, ghost_r / max(d[i], ghost_r + 1e-3))) + 0.03,
-                                     near=0.3 + ghost_r, far=2.6 - ghost_r)[0])
-            for i, t in enumerate(candidates)
-        ])  # fmt: skip
+        near = np.full(len(candidates), camera.RELIABLE_RANGE[0])
+        far = np.full(len(candidates), p.miss_range)
+        for i, t in enumerate(candidates):
+            if t.predicted:
+                margin[i] = math.asin(min(1.0, ghost_r / max(d[i], ghost_r + 1e-3))) + 0.03
+                near[i], far[i] = 0.3 + ghost_r, 2.6 - ghost_r
+        view = camera.in_view(cam, xs, ys, margin=margin, near=near, far=far)
         if not view.any():
             return
         clear = self.occlusion.visible(cam, xs[view], ys[view], stop_short=0.1)

@@ -108,13 +108,18 @@ class Localiser:
 
     @property
     def sigma(self) -> tuple[float, float, float]:
-        d = np.sqrt(np.maximum(np.diag(self.cov), 0.0))
-        return float(d[0]), float(d[1]), float(d[2])
+        # Scalar math (read at every odometry): the same correctly rounded square roots as numpy's.
+        c = self.cov
+        return (
+            math.sqrt(max(float(c[0, 0]), 0.0)),
+            math.sqrt(max(float(c[1, 1]), 0.0)),
+            math.sqrt(max(float(c[2, 2]), 0.0)),
+        )
 
     @property
     def localised(self) -> bool:
-        s = self.sigma
-        return max(s[0], s[1]) < self.params.localised_sigma
+        c = self.cov
+        return math.sqrt(max(float(c[0, 0]), float(c[1, 1]), 0.0)) < self.params.localised_sigma
 
     def _propagate(self, odom_pose: Pose2) -> None:
         p = self.params
