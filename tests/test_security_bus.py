@@ -27,6 +27,7 @@ import zenoh
 from conftest import ROOT, free_port, settle, stop_group, wait_port
 
 from bus_schema import keys
+from bus_schema import params as bp
 from bus_schema.bus import Bus, QueryTimeout
 from bus_schema.clock import Clock
 from bus_schema.messages import (
@@ -39,15 +40,23 @@ from bus_schema.messages import (
     NavGoalResponse,
     Odometry,
     PaceAck,
+    ParamGet,
+    ParamReply,
+    ParamSet,
     Twist,
 )
 from bus_schema.zconfig import ZenohSettings
 from deploy.secure.certs import make_certs
 from deploy.secure.configs import SIM_ROUTER, Topology, Written, write_deployment
+from services.nav_planner import params as nav_params
+from services.random_goal import params as goal_params
 
 ROBOTS = ("robot1", "robot2")
 ARRIVAL = 15.0  # [s] wall: generous bound for an authorised message to cross two routers
 STARTUP = 60.0  # [s] wall: a router process starting on a loaded 2-core machine
+REFUSED = 2.0  # [s] wall: how long a query the ACL drops waits for the reply that never comes
+# The witnesses' control queryable: the simulator's own param/get, which the viewers may query too.
+WITNESS = bp.get_key("simulator")
 
 
 @dataclass(frozen=True)
@@ -144,7 +153,7 @@ class Witness:
             loop.call_soon_threadsafe(record, str(query.key_expr), payload)
 
         self._sub = self.bus.session.declare_subscriber(f"{self.bus.namespace}/**", on_sample)
-        self._queryable = self.bus.session.declare_queryable(f"{self.bus.namespace}/svc/witness", on_query)
+        self._queryable = self.bus.session.declare_queryable(self.bus.key(WITNESS), on_query)
 
     def saw(self, rel: str, payload: bytes) -> bool:
         return (rel, payload) in self.seen
@@ -166,7 +175,7 @@ async def deliver(sender: Bus, rel: str, witness: Witness) -> None:
     try:
         async with asyncio.timeout(ARRIVAL):
             while not waiter.done():
-                if rel == "svc/witness":
+                if rel == WITNESS:
                     sender.session.get(sender.key(rel), lambda _reply: None, payload=payload, timeout=1.0)
                 else:
                     sender.put_raw(rel, payload)
@@ -299,13 +308,13 @@ class TestAccessControl:
             await assert_dropped(pose2, keys.pose("robot2"), keys.CLOCK, witness)
 
     async def test_the_viewer_watches_but_cannot_publish(self, deployment: Deployment) -> None:
-        """The viewer receives the simulator's data and queries svc/**, but its puts are dropped."""
+        """The viewer receives the simulator's data and queries param/get, but its puts are dropped."""
         async with buses(deployment, "viewer", "simulator") as (viewer, sim):
             watched = Witness(viewer)
             await deliver(sim, keys.odom("robot1"), watched)
             witness = Witness(sim)
             for forbidden in (keys.cmd_vel("robot1"), keys.ESTOP, "viewer/anything"):
-                await assert_dropped(viewer, "svc/witness", forbidden, witness)
+                await assert_dropped(viewer, WITNESS, forbidden, witness)
 
     async def test_the_viewer_cannot_serve_or_command_navigation(self, deployment: Deployment) -> None:
         """A viewer's queryable is never reached and its NavigateToPose goal gets no answer; the controller's does."""
@@ -336,6 +345,135 @@ class TestAccessControl:
             await alive.wait_for(lambda tokens: keys.alive("nav_planner-robot2") in tokens, ARRIVAL)
             await settle()
             assert keys.alive("nav_planner-robot1") not in alive.tokens
+
+
+PLANNER_PARAM = "controller.max_linear"  # live, [m/s]
+GOAL_PARAM = "goal.tries"  # live
+
+
+def planner_params(bus: Bus, process: str) -> tuple[bp.ParamServer, list[object]]:
+    """A nav planner's real param server on `bus`, and the values every applied set leaves."""
+    server = bp.ParamServer(nav_params.SECTION, nav_params.Section())
+    applied: list[object] = []
+    server.watch(lambda section: applied.append(bp.group(section, "controller").max_linear))  # type: ignore[attr-defined]
+    server.serve(bus, process)
+    return server, applied
+
+
+def value(reply: ParamReply, name: str) -> object:
+    return next(p.value for p in reply.params if p.name == name)
+
+
+class TestParameters:
+    """`{process}/param/get` and `/set` under access control: anyone may read a process's params,
+    only the processes of its own side (its robot's, the sim host's for a fleet process) may set them."""
+
+    async def test_another_robot_reads_but_cannot_set_a_planners_params(self, deployment: Deployment) -> None:
+        """robot1's controller gets nav_planner-robot2's params; its set gets no reply and changes nothing;
+        robot2's own controller sets the same parameter."""
+        async with buses(deployment, "nav_planner-robot2", "controller-robot1", "controller-robot2") as (
+            planner2,
+            controller1,
+            controller2,
+        ):
+            _, applied = planner_params(planner2, "nav_planner-robot2")
+            await settle()
+            get, get_key = ParamGet(name=PLANNER_PARAM), bp.get_key("nav_planner-robot2")
+            before = value(await controller1.query(get_key, get, ParamReply, timeout=ARRIVAL), PLANNER_PARAM)
+            change = ParamSet(name=PLANNER_PARAM, value=0.1)
+            assert before != 0.1
+            with pytest.raises(QueryTimeout):
+                await controller1.query(bp.set_key("nav_planner-robot2"), change, ParamReply, timeout=REFUSED)
+            assert value(await controller1.query(get_key, get, ParamReply, timeout=ARRIVAL), PLANNER_PARAM) == before
+            assert applied == []
+            reply = await controller2.query(bp.set_key("nav_planner-robot2"), change, ParamReply, timeout=ARRIVAL)
+            assert reply.accepted and value(reply, PLANNER_PARAM) == 0.1
+            assert applied == [0.1]
+            assert value(await controller1.query(get_key, get, ParamReply, timeout=ARRIVAL), PLANNER_PARAM) == 0.1
+
+    async def test_a_robots_own_processes_set_its_params(self, deployment: Deployment) -> None:
+        """robot1's controller changes nav_planner-robot1's live parameter through robot1's router."""
+        async with buses(deployment, "nav_planner-robot1", "controller-robot1") as (planner1, controller1):
+            _, applied = planner_params(planner1, "nav_planner-robot1")
+            await settle()
+            change = ParamSet(name=PLANNER_PARAM, value=0.15)
+            reply = await controller1.query(bp.set_key("nav_planner-robot1"), change, ParamReply, timeout=ARRIVAL)
+            assert reply.accepted and reply.process == "nav_planner-robot1" and value(reply, PLANNER_PARAM) == 0.15
+            assert applied == [0.15]
+
+    async def test_the_sim_host_and_the_viewer_read_but_cannot_set_a_robots_params(self, deployment: Deployment) -> None:
+        """The simulator and the viewer get nav_planner-robot1's params; their sets are dropped."""
+        async with buses(deployment, "nav_planner-robot1", "simulator", "viewer") as (planner1, sim, viewer):
+            _, applied = planner_params(planner1, "nav_planner-robot1")
+            await settle()
+            for asker in (sim, viewer):
+                got = await asker.query(bp.get_key("nav_planner-robot1"), ParamGet(name=PLANNER_PARAM), ParamReply, ARRIVAL)
+                assert got.process == "nav_planner-robot1"
+                with pytest.raises(QueryTimeout):
+                    change = ParamSet(name=PLANNER_PARAM, value=0.05)
+                    await asker.query(bp.set_key("nav_planner-robot1"), change, ParamReply, timeout=REFUSED)
+            assert applied == []
+
+    async def test_a_fleet_process_is_set_from_the_sim_host_only(self, deployment: Deployment) -> None:
+        """random_goal's params: a robot's controller reads them but its set is dropped; the sim host's logger sets them."""
+        async with buses(deployment, "random_goal", "controller-robot1", "logger") as (goals, controller1, logger):
+            server = bp.ParamServer(goal_params.SECTION, goal_params.Section())
+            server.serve(goals, "random_goal")
+            await settle()
+            get, change = ParamGet(name=GOAL_PARAM), ParamSet(name=GOAL_PARAM, value=7)
+            before = value(await controller1.query(bp.get_key("random_goal"), get, ParamReply, timeout=ARRIVAL), GOAL_PARAM)
+            assert before != 7
+            with pytest.raises(QueryTimeout):
+                await controller1.query(bp.set_key("random_goal"), change, ParamReply, timeout=REFUSED)
+            after = await controller1.query(bp.get_key("random_goal"), get, ParamReply, timeout=ARRIVAL)
+            assert value(after, GOAL_PARAM) == before
+            reply = await logger.query(bp.set_key("random_goal"), change, ParamReply, timeout=ARRIVAL)
+            assert reply.accepted and value(reply, GOAL_PARAM) == 7
+
+    async def test_no_process_serves_another_ones_params(self, deployment: Deployment) -> None:
+        """robot1's controller cannot answer for nav_planner-robot2 nor take its sets; the genuine planner's answer arrives."""
+        async with buses(deployment, "controller-robot1", "controller-robot2", "nav_planner-robot2") as (
+            controller1,
+            controller2,
+            planner2,
+        ):
+            _, stolen = planner_params(controller1, "nav_planner-robot2")
+            await settle()
+            with pytest.raises(QueryTimeout):
+                await controller2.query(bp.get_key("nav_planner-robot2"), ParamGet(), ParamReply, timeout=REFUSED)
+            change = ParamSet(name=PLANNER_PARAM, value=0.12)
+            with pytest.raises(QueryTimeout):
+                await controller2.query(bp.set_key("nav_planner-robot2"), change, ParamReply, timeout=REFUSED)
+            assert stolen == []
+            _, applied = planner_params(planner2, "nav_planner-robot2")
+            await settle()
+            reply = await controller2.query(bp.set_key("nav_planner-robot2"), change, ParamReply, timeout=ARRIVAL)
+            assert reply.accepted and applied == [0.12] and stolen == []
+
+
+    async def test_a_wildcard_set_or_queryable_reaches_no_other_robot(self, deployment: Deployment) -> None:
+        """robot1's controller sets `*/param/set` and serves `*/param/set`: robot2's planner applies
+        nothing and robot2's controller's own set reaches only robot2's planner."""
+        async with buses(deployment, "nav_planner-robot2", "controller-robot1", "controller-robot2") as (
+            planner2,
+            controller1,
+            controller2,
+        ):
+            _, applied = planner_params(planner2, "nav_planner-robot2")
+            overheard: list[str] = []
+            controller1.session.declare_queryable(controller1.key("*/param/set"), lambda q: overheard.append(str(q.key_expr)))
+            controller1.session.declare_queryable(controller1.key("**"), lambda q: overheard.append(str(q.key_expr)))
+            await settle()
+            change = ParamSet(name=PLANNER_PARAM, value=0.09)
+            with pytest.raises(QueryTimeout):
+                await controller1.query("*/param/set", change, ParamReply, timeout=REFUSED)
+            with pytest.raises(QueryTimeout):
+                await controller1.query("**", change, ParamReply, timeout=REFUSED)
+            assert applied == []
+            reply = await controller2.query(bp.set_key("nav_planner-robot2"), change, ParamReply, timeout=ARRIVAL)
+            assert reply.accepted and applied == [0.09]
+            # Its own wildcard queries reach its own queryables inside its session, never through a router.
+            assert controller1.key(bp.set_key("nav_planner-robot2")) not in overheard
 
 
 class TestSecureMission:

@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from bus_schema import registry
 from bus_schema.zconfig import ConfigError
 from deploy.secure import configs
 from deploy.secure.certs import CertError, make_certs
@@ -147,12 +148,13 @@ class TestConfigs:
 
 class TestAccessControlRules:
     def test_only_the_planner_or_its_link_may_send_cmd_vel(self, tmp_path: Path) -> None:
-        """robot1's cmd_vel deny covers every face but the planner (robot router) or robot1's link (sim router)."""
+        """robot1's planner topics' deny (cmd_vel among them) bars every face but the planner (robot
+        router) or robot1's link (sim router)."""
         topo = topology(tmp_path)
         sim_faces = {f.id for f in faces(topo, SIM_ROUTER)}
-        assert policy_subjects(access_control(topo, SIM_ROUTER), "only-robot1-cmd_vel") == sim_faces - {"router-robot1"}
+        assert policy_subjects(access_control(topo, SIM_ROUTER), "only-robot1-nav_planner") == sim_faces - {"router-robot1"}
         robot_faces = {f.id for f in faces(topo, "router-robot1")}
-        barred = policy_subjects(access_control(topo, "router-robot1"), "only-robot1-cmd_vel")
+        barred = policy_subjects(access_control(topo, "router-robot1"), "only-robot1-nav_planner")
         assert barred == robot_faces - {"nav_planner-robot1"}
         assert "router-sim" in barred
 
@@ -169,8 +171,56 @@ class TestAccessControlRules:
         assert set(rules["watch"]["messages"]) | set(rules["watch-services"]["messages"]) == {
             "declare_subscriber", "declare_liveliness_subscriber", "liveliness_query", "query",
         }  # fmt: skip
-        assert rules["watch-services"]["key_exprs"] == ["fleet/svc/**"]
+        assert {"fleet/svc/item_assessment", "fleet/svc/random_goal", "fleet/simulator/param/get"} <= set(
+            rules["watch-services"]["key_exprs"]
+        )
+        assert not any(k.endswith("/param/set") or "/nav/" in k for k in rules["watch-services"]["key_exprs"])
         assert all(r["flows"] == ["ingress"] for r in rules.values() if r["permission"] == "deny")
+
+    def test_a_process_params_are_set_only_from_its_own_side(self, tmp_path: Path) -> None:
+        """A robot process's param/set may be queried only by faces carrying its robot's processes, a
+        fleet process's only by faces carrying the sim host's; param/get by every service and viewer."""
+        topo = topology(tmp_path)
+        sim, robot1 = access_control(topo, SIM_ROUTER), access_control(topo, "router-robot1")
+        rules = {r["id"]: r for r in sim["rules"]}  # type: ignore[attr-defined]
+        planners = registry.process_names(registry.BY_KEY["{process}/param/set"].publishers, ["robot1"])
+        robot1_sets = {f"auro/{p}/param/set" for p in planners if p.endswith("-robot1")}
+        assert robot1_sets <= set(rules["call-robot1"]["key_exprs"])
+        assert "auro/robot1/nav/goal" in rules["call-robot1"]["key_exprs"]
+        assert rules["call-robot1"]["permission"] == "allow" and rules["call-robot1"]["messages"] == ["query"]
+        other_calls = {k for r in sim["rules"] if "query" in r["messages"] and r["id"] != "call-robot1" for k in r["key_exprs"]}  # type: ignore[attr-defined]
+        assert not robot1_sets & other_calls
+        assert policy_subjects(sim, "call-robot1") == {"router-robot1"}
+        assert "auro/random_goal/param/set" in rules["call-sim"]["key_exprs"]
+        assert "router-robot1" not in policy_subjects(sim, "call-sim")
+        assert policy_subjects(robot1, "call-sim") == policy_subjects(robot1, "call-robot2") == {"router-sim"}
+        assert "auro/nav_planner-robot2/param/get" in rules["call-services"]["key_exprs"]
+        assert "auro/nav_planner-robot2/param/get" in rules["watch-services"]["key_exprs"]
+        assert policy_subjects(sim, "watch-services") == {"viewer"}
+
+    def test_queries_and_queryables_are_granted_on_concrete_keys_only(self, tmp_path: Path) -> None:
+        """No grant holds a wildcard (zenoh would let `*/param/set` past a deny on each key); each
+        process serves its own param queryables, the planner its robot's NavigateToPose."""
+        topo = topology(tmp_path)
+        acl = access_control(topo, "router-robot1")
+        grants = [r for r in acl["rules"] if r["messages"] != ["put", "delete"] and r["id"] not in ("bus", "deliver", "watch")]  # type: ignore[attr-defined]
+        assert grants and all("*" not in k for r in grants for k in r["key_exprs"])
+        rules = {r["id"]: r for r in acl["rules"]}  # type: ignore[attr-defined]
+        assert set(rules["serve-nav_planner-robot1"]["key_exprs"]) == {
+            "auro/robot1/nav/goal", "auro/robot1/nav/cancel",
+            "auro/nav_planner-robot1/param/get", "auro/nav_planner-robot1/param/set",
+        }  # fmt: skip
+        assert policy_subjects(acl, "serve-nav_planner-robot1") == {"nav_planner-robot1"}
+        assert policy_subjects(acl, "serve-nav_planner-robot2") == {"router-sim"}
+        assert "query" not in rules["bus"]["messages"] and "declare_queryable" not in rules["bus"]["messages"]
+
+    def test_the_world_and_the_sensors_are_the_registrys_simulator_topics(self, tmp_path: Path) -> None:
+        """Only the simulator puts the topics the registry lists it as the publisher of."""
+        rules = {r["id"]: r for r in access_control(topology(tmp_path), SIM_ROUTER)["rules"]}  # type: ignore[attr-defined]
+        world = {f"auro/{e.key}" for e in registry.topics() if e.publishers == ("simulator",) and not e.per_robot}
+        assert set(rules["only-simulator"]["key_exprs"]) == world >= {"auro/clock", "auro/item_log", "auro/sim/truth"}
+        sensors = {f"auro/robot2/{k}" for k in ("odom", "scan", "items", "camera")}
+        assert set(rules["only-robot2-simulator"]["key_exprs"]) == sensors
 
     def test_subjects_bind_the_username_to_the_certificate(self, tmp_path: Path) -> None:
         """With mTLS each subject needs the username and the certificate of one identity; without, the name only."""
