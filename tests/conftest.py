@@ -7,6 +7,7 @@ see each other's traffic.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import io
 import os
 import signal
@@ -15,11 +16,13 @@ import subprocess
 import sys
 import time
 import uuid
-from collections.abc import AsyncIterator, Iterator
+from collections.abc import AsyncIterator, Callable, Iterator
 from pathlib import Path
 
 import pytest
+import zenoh
 
+from bus_schema import keys
 from bus_schema.bus import Bus
 from bus_schema.zconfig import ZenohSettings
 
@@ -118,6 +121,78 @@ async def bus2(zsettings: ZenohSettings) -> AsyncIterator[Bus]:
         yield b
 
 
-async def settle() -> None:
-    """Give zenoh a moment to propagate new declarations through the router."""
-    await asyncio.sleep(0.2)
+# --- waiting on bus events ----------------------------------------------------------------
+#
+# Declarations travel through the router; a test waits until the event it needs has happened
+# (a subscription reachable, a queryable answering, a token alive), never for a fixed time. Each
+# wait is bounded and fails the test saying what never happened.
+
+WAIT = 10.0  # [s] wall time a test waits for a declaration to reach the other side
+
+
+async def wait_until(predicate: Callable[[], bool], timeout: float = WAIT, what: str = "the condition") -> None:
+    """Poll `predicate` on the loop until it holds; fails the test after `timeout` [s]."""
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() >= deadline:
+            raise AssertionError(f"{what}: still not so after {timeout:g} s")
+        await asyncio.sleep(0.01)
+
+
+async def _matched(entity: zenoh.Publisher | zenoh.Querier, what: str, timeout: float) -> None:
+    # The listener reports the current status at once when it matches, then every change; zenoh
+    # calls it on its own thread, so it only wakes the loop.
+    loop = asyncio.get_running_loop()
+    matched = asyncio.Event()
+
+    def on_status(status: zenoh.MatchingStatus) -> None:
+        if status.matching:
+            with contextlib.suppress(RuntimeError):  # the loop is closing
+                loop.call_soon_threadsafe(matched.set)
+
+    listener = entity.declare_matching_listener(zenoh.handlers.Callback(on_status, indirect=False))
+    try:
+        async with asyncio.timeout(timeout):
+            await matched.wait()
+    except TimeoutError:
+        raise AssertionError(f"{what}: nothing matched after {timeout:g} s") from None
+    finally:
+        listener.undeclare()  # type: ignore[no-untyped-call]
+
+
+async def wait_matching(bus: Bus, rel: str, timeout: float = WAIT) -> None:
+    """Wait until a subscriber on another side (or this session) matches what `bus` puts on `rel`.
+
+    Matching is a property of the session and the key, not of one publisher: a publisher declared
+    here for the wait sees the subscribers that the bus's own publisher (or `put_raw`) reaches.
+    """
+    publisher = bus.session.declare_publisher(bus.key(rel))
+    try:
+        await _matched(publisher, f"a subscriber for {rel} seen from {bus.namespace}", timeout)
+    finally:
+        publisher.undeclare()  # type: ignore[no-untyped-call]
+
+
+async def wait_queryable(bus: Bus, rel: str, timeout: float = WAIT) -> None:
+    """Wait until a queryable that `bus.query(rel, ...)` would reach is declared."""
+    querier = bus.session.declare_querier(bus.key(rel), target=zenoh.QueryTarget.BEST_MATCHING)
+    try:
+        await _matched(querier, f"a queryable for {rel} seen from {bus.namespace}", timeout)
+    finally:
+        querier.undeclare()  # type: ignore[no-untyped-call]
+
+
+async def wait_alive(bus: Bus, *processes: str, timeout: float = WAIT) -> None:
+    """Wait until every one of `processes` holds its liveliness token (`keys.alive`)."""
+    watch = bus.alive(keys.ALL_ALIVE)
+    wanted = {keys.alive(p) for p in processes}
+    try:
+        await watch.wait_for(lambda tokens: wanted <= tokens, timeout)
+    except TimeoutError:
+        raise AssertionError(f"not alive after {timeout:g} s: {sorted(wanted - watch.tokens)}") from None
+
+
+async def quiet_period(seconds: float = 0.3) -> None:
+    """A fixed wait for tests asserting that something does NOT arrive: no event marks an
+    absence, so they give a sample that was wrongly let through this long to show up."""
+    await asyncio.sleep(seconds)

@@ -7,7 +7,7 @@ import asyncio
 from collections.abc import Callable
 
 import pytest
-from conftest import settle
+from conftest import quiet_period, wait_matching
 
 from bus_schema import keys
 from bus_schema.bus import Bus
@@ -40,7 +40,7 @@ class TestSleep:
     async def test_sleep_returns_when_sim_time_reaches_the_deadline(self, bus: Bus, bus2: Bus) -> None:
         """sleep(1.0) at t=0 is still pending at t=0.9 and returns at t=1.0, whatever the wall time."""
         clock = Clock(bus)
-        await settle()
+        await wait_matching(bus2, keys.CLOCK)
         await tick(bus2, clock, 0.0)
         sleeper = asyncio.create_task(clock.sleep(1.0))
         for stamp in (0.3, 0.6, 0.9):
@@ -52,7 +52,7 @@ class TestSleep:
     async def test_stale_stamps_do_not_move_time_back(self, bus: Bus, bus2: Bus) -> None:
         """A stamp older than now (e.g. a restarted publisher's late sample) is ignored."""
         clock = Clock(bus)
-        await settle()
+        await wait_matching(bus2, keys.CLOCK)
         await tick(bus2, clock, 5.0)
         bus2.publish(keys.CLOCK, ClockMsg(stamp=2.0))
         await tick(bus2, clock, 5.5)
@@ -61,7 +61,7 @@ class TestSleep:
     async def test_sleep_until_the_past_returns_at_once(self, bus: Bus, bus2: Bus) -> None:
         """sleep_until a time already reached does not wait for another tick."""
         clock = Clock(bus)
-        await settle()
+        await wait_matching(bus2, keys.CLOCK)
         await tick(bus2, clock, 3.0)
         await asyncio.wait_for(clock.sleep_until(2.0), 1)
 
@@ -78,7 +78,8 @@ class TestPacing:
         acks = bus2.reliable(keys.ALL_PACE, PaceAck)
         paced = Clock(bus, participant="nav")
         plain = Clock(bus)
-        await settle()
+        await wait_matching(bus2, keys.CLOCK)
+        await wait_matching(bus, keys.pace("nav"))
         await tick(bus2, paced, 1.0)
         await until(lambda: plain.now == 1.0)
         task = asyncio.create_task(paced.sleep(0.5))
@@ -97,7 +98,8 @@ class TestPacing:
         lag = 0.05
         acks = bus2.reliable(keys.pace("loop"), PaceAck)
         clock = Clock(bus, participant="loop")
-        await settle()
+        await wait_matching(bus2, keys.CLOCK)
+        await wait_matching(bus, keys.pace("loop"))
         seen: list[float] = []
 
         async def consumer() -> None:
@@ -122,7 +124,8 @@ class TestPacing:
         does not wait for them (the default lag), none then, and again once it does (lock step)."""
         acks = bus2.reliable(keys.ALL_PACE, PaceAck)
         pose = Clock(bus, participant="pose-robot1", input_driven=True)
-        await settle()
+        await wait_matching(bus, keys.pace("pose-robot1"))
+        await wait_matching(bus2, keys.SIM_MISSION)
 
         def mission(input_acks: bool) -> MissionInfo:
             return MissionInfo(stamp=0.0, robots=1, seed=0, duration=10.0, obstacles=True, camera="fast", input_acks=input_acks)
@@ -137,7 +140,7 @@ class TestPacing:
         await until(lambda: pose.input_acks)
         pose.handled(0.08)
         assert (await acks.recv(10)).msg.awaiting == pytest.approx(0.08, abs=1e-5)
-        await settle()
+        await quiet_period()  # no event marks an ack not sent (0.04, 0.06, or a repeat of 0.08)
         assert len(acks) == 0  # nothing for 0.04 and 0.06
 
 
@@ -167,7 +170,7 @@ class TestForgedSamples:
         """After a forged sample stamped far ahead, later real samples still move time and wake
         sleepers; the refusal is logged."""
         clock = Clock(bus)
-        await settle()
+        await wait_matching(bus2, keys.CLOCK)
         await tick(bus2, clock, 1.0)
         sleeper = asyncio.create_task(clock.sleep_until(1.5))
         bus2.publish(keys.CLOCK, ClockMsg(stamp=1.0e6))

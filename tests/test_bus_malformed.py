@@ -10,7 +10,7 @@ import logging
 import math
 
 import pytest
-from conftest import settle
+from conftest import wait_matching, wait_queryable
 
 from bus_schema import keys
 from bus_schema.bus import Bus, QueryError
@@ -41,7 +41,7 @@ class TestMalformedPayloads:
     ) -> None:
         """A bad payload is counted, logged with its key, dropped; the next good one arrives."""
         sub = bus.latest(keys.odom("robot1"), Odometry)
-        await settle()
+        await wait_matching(bus2, keys.odom("robot1"))
         with caplog.at_level(logging.WARNING, logger="auro.bus.rejected"):
             bus2.put_raw(keys.odom("robot1"), BAD_PAYLOADS[kind])
             # Zenoh drops (rather than blocks) a sample behind a congested link, as after the
@@ -62,7 +62,7 @@ class TestMalformedPayloads:
     async def test_reliable_queue_keeps_good_messages_around_bad_ones(self, bus: Bus, bus2: Bus) -> None:
         """Bad payloads between good ones leave the queue holding exactly the good ones, in order."""
         sub = bus.reliable(keys.odom("robot1"), Odometry, maxsize=100)
-        await settle()
+        await wait_matching(bus2, keys.odom("robot1"))
         for i, payload in enumerate(BAD_PAYLOADS.values()):
             bus2.publish(keys.odom("robot1"), GOOD.model_copy(update={"stamp": float(i)}))
             bus2.put_raw(keys.odom("robot1"), payload)
@@ -77,7 +77,7 @@ class TestMalformedPayloads:
     ) -> None:
         """A flood of bad payloads on one key logs one line, yet every one is counted."""
         sub = bus.latest(keys.odom("robot1"), Odometry)
-        await settle()
+        await wait_matching(bus2, keys.odom("robot1"))
         with caplog.at_level(logging.WARNING, logger="auro.bus.rejected"):
             for _ in range(50):
                 bus2.put_raw(keys.odom("robot1"), b"{")
@@ -89,7 +89,7 @@ class TestMalformedPayloads:
     async def test_queryable_refuses_raw_garbage_with_bad_request(self, bus: Bus, bus2: Bus) -> None:
         """A query whose payload is not JSON gets BAD_REQUEST and the queryable still answers."""
         bus.serve("svc/echo", RandomGoalRequest, lambda r: RandomGoalReply(x=r.x, y=r.y, yaw=r.yaw))
-        await settle()
+        await wait_queryable(bus2, "svc/echo")
         # The raw get blocks its thread until the reply, and the queryable answers on this loop.
         replies = await asyncio.to_thread(lambda: list(bus2.session.get(bus2.key("svc/echo"), payload=b"{garbage", timeout=5)))
         reply = replies[0]

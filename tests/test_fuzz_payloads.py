@@ -9,7 +9,7 @@ import json
 import logging
 
 import pytest
-from conftest import settle
+from conftest import wait_matching, wait_queryable
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from pydantic import BaseModel
@@ -125,7 +125,7 @@ class TestOnTheBus:
         """Every malformed payload is dropped (counted, logged rate-limited); a valid message after them arrives."""
         corpus = draw(malformed(EStop), 40, seed=1)
         sub = bus2.latest(keys.ESTOP, EStop)
-        await settle()
+        await wait_matching(bus, keys.ESTOP)
         with caplog.at_level(logging.WARNING, logger="auro.bus.rejected"):
             for payload in corpus:
                 bus.put_raw(keys.ESTOP, payload)
@@ -142,7 +142,7 @@ class TestOnTheBus:
     async def test_queryable_refuses_malformed_requests(self, bus: Bus, bus2: Bus) -> None:
         """Each malformed request gets a BAD_REQUEST error reply; the queryable still answers valid ones."""
         bus2.serve("svc/cancel", NavCancel, lambda m: NavCancelResponse(goal_id=m.goal_id, canceled=True))
-        await settle()
+        await wait_queryable(bus, "svc/cancel")
         codes = [await query_raw(bus, "svc/cancel", p) for p in draw(malformed(NavCancel), 25, seed=2)]
         assert set(codes) == {"BAD_REQUEST"}
         reply = await bus.query("svc/cancel", NavCancel(goal_id="ok"), NavCancelResponse)
