@@ -144,9 +144,9 @@ class TestHostViewerAcl:
     def test_a_robot_routers_host_viewer_is_allow_listed_read_only(self, tmp_path: Path) -> None:
         topology = configs.Topology(robots=ROBOTS, cert_dir=tmp_path, host_viewers=True)
         acl = configs.access_control(topology, "router-robot1")
-        policies = {str(p["id"]): p["subjects"] for p in acl["policies"]}  # type: ignore[attr-defined]
-        assert "viewer-robot1" in policies["viewers"]
-        assert "viewer-robot1" not in policies["services"]
+        held = {str(p["id"]) for p in acl["policies"] if "viewer-robot1" in p["subjects"]}  # type: ignore[attr-defined]
+        assert held == {"bus", "watch-services"}  # watch and receive; query only what anyone may
+        assert "publish-nav_planner-robot1" not in held
         assert "viewer-robot2" not in topology.local_identities("router-robot1")
         assert topology.router_of("viewer-robot2") == "router-robot2"
         plain = configs.Topology(robots=ROBOTS, cert_dir=tmp_path)

@@ -299,6 +299,13 @@ class TestAccessControl:
             await assert_dropped(planner2, keys.cmd_vel("robot2"), keys.cmd_vel("robot1"), witness)
             await assert_dropped(controller1, keys.state("robot1"), keys.cmd_vel("robot1"), witness)
 
+    async def test_a_wildcard_put_reaches_no_one(self, deployment: Deployment) -> None:
+        """robot2's planner's put on `*/cmd_vel` or `**` is dropped: no deny per key could catch it, no grant includes it."""
+        async with buses(deployment, "simulator", "nav_planner-robot2") as (sim, planner2):
+            witness = Witness(sim)
+            for forbidden in ("*/cmd_vel", "**"):
+                await assert_dropped(planner2, keys.cmd_vel("robot2"), forbidden, witness)
+
     async def test_a_robot_host_cannot_publish_for_another_robot_or_the_world(self, deployment: Deployment) -> None:
         """robot2's processes cannot publish robot1's pose, odometry or the sim clock."""
         async with buses(deployment, "simulator", "pose-robot2") as (sim, pose2):

@@ -40,6 +40,18 @@ def policy_subjects(acl: dict[str, object], policy_id: str) -> set[str]:
     return {s for p in policies if p["id"] == policy_id for s in p["subjects"]}
 
 
+def put_grants(acl: dict[str, object]) -> dict[str, set[str]]:
+    """Key -> the ids of the rules that allow a put on it."""
+    rules = acl["rules"]
+    assert isinstance(rules, list)
+    granted: dict[str, set[str]] = {}
+    for r in rules:
+        if "put" in r["messages"] and "ingress" in r["flows"]:
+            for key in r["key_exprs"]:
+                granted.setdefault(key, set()).add(r["id"])
+    return granted
+
+
 def openssl(*args: str) -> str:
     return subprocess.run(["openssl", *args], capture_output=True, text=True, check=True).stdout
 
@@ -148,34 +160,31 @@ class TestConfigs:
 
 class TestAccessControlRules:
     def test_only_the_planner_or_its_link_may_send_cmd_vel(self, tmp_path: Path) -> None:
-        """robot1's planner topics' deny (cmd_vel among them) bars every face but the planner (robot
-        router) or robot1's link (sim router)."""
+        """robot1's cmd_vel is granted to the planner (robot router) or robot1's link (sim router), and to no other face."""
         topo = topology(tmp_path)
-        sim_faces = {f.id for f in faces(topo, SIM_ROUTER)}
-        assert policy_subjects(access_control(topo, SIM_ROUTER), "only-robot1-nav_planner") == sim_faces - {"router-robot1"}
-        robot_faces = {f.id for f in faces(topo, "router-robot1")}
-        barred = policy_subjects(access_control(topo, "router-robot1"), "only-robot1-nav_planner")
-        assert barred == robot_faces - {"nav_planner-robot1"}
-        assert "router-sim" in barred
+        for router, holder in ((SIM_ROUTER, "router-robot1"), ("router-robot1", "nav_planner-robot1")):
+            acl = access_control(topo, router)
+            assert policy_subjects(acl, "publish-nav_planner-robot1") == {holder}
+            assert put_grants(acl)["auro/robot1/cmd_vel"] == {"publish-nav_planner-robot1"}
 
-    def test_the_viewer_is_allow_listed_and_services_share_the_bus_rule(self, tmp_path: Path) -> None:
-        """The viewer gets only the watch rules; every service and link gets the namespace-wide rule."""
+    def test_every_face_watches_and_the_viewer_sends_only_reads(self, tmp_path: Path) -> None:
+        """Every face may subscribe and receive on the namespace; the viewer holds no grant but the
+        queries anyone may make, and those are reads (no param/set, no NavigateToPose)."""
         topo = topology(tmp_path, namespace="fleet")
         acl = access_control(topo, SIM_ROUTER)
         assert acl["default_permission"] == "deny"
-        assert policy_subjects(acl, "viewers") == {"viewer"}
-        assert "viewer" not in policy_subjects(acl, "services")
-        assert isinstance(acl["rules"], list)
+        assert policy_subjects(acl, "bus") == {f.id for f in faces(topo, SIM_ROUTER)}
+        assert isinstance(acl["rules"], list) and isinstance(acl["policies"], list)
         rules = {r["id"]: r for r in acl["rules"]}
-        assert rules["bus"]["key_exprs"] == ["fleet/**"]
-        assert set(rules["watch"]["messages"]) | set(rules["watch-services"]["messages"]) == {
-            "declare_subscriber", "declare_liveliness_subscriber", "liveliness_query", "query",
-        }  # fmt: skip
+        assert rules["watch"]["key_exprs"] == rules["deliver"]["key_exprs"] == ["fleet/**"]
+        assert set(rules["watch"]["messages"]) == {"declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"}
+        assert rules["deliver"]["flows"] == ["egress"]
+        assert {p["id"] for p in acl["policies"] if "viewer" in p["subjects"]} == {"bus", "watch-services"}
         assert {"fleet/svc/item_assessment", "fleet/svc/random_goal", "fleet/simulator/param/get"} <= set(
             rules["watch-services"]["key_exprs"]
         )
         assert not any(k.endswith("/param/set") or "/nav/" in k for k in rules["watch-services"]["key_exprs"])
-        assert all(r["flows"] == ["ingress"] for r in rules.values() if r["permission"] == "deny")
+        assert all(r["permission"] == "allow" and r["flows"] == ["ingress"] for r in rules.values() if r["id"] != "deliver")
 
     def test_a_process_params_are_set_only_from_its_own_side(self, tmp_path: Path) -> None:
         """A robot process's param/set may be queried only by faces carrying its robot's processes, a
@@ -198,12 +207,12 @@ class TestAccessControlRules:
         assert "auro/nav_planner-robot2/param/get" in rules["watch-services"]["key_exprs"]
         assert policy_subjects(sim, "watch-services") == {"viewer"}
 
-    def test_queries_and_queryables_are_granted_on_concrete_keys_only(self, tmp_path: Path) -> None:
+    def test_what_a_face_sends_is_granted_on_concrete_keys_only(self, tmp_path: Path) -> None:
         """No grant holds a wildcard (zenoh would let `*/param/set` past a deny on each key); each
         process serves its own param queryables, the planner its robot's NavigateToPose."""
         topo = topology(tmp_path)
         acl = access_control(topo, "router-robot1")
-        grants = [r for r in acl["rules"] if r["messages"] != ["put", "delete"] and r["id"] not in ("bus", "deliver", "watch")]  # type: ignore[attr-defined]
+        grants = [r for r in acl["rules"] if r["id"] not in ("deliver", "watch")]  # type: ignore[attr-defined]
         assert grants and all("*" not in k for r in grants for k in r["key_exprs"])
         rules = {r["id"]: r for r in acl["rules"]}  # type: ignore[attr-defined]
         assert set(rules["serve-nav_planner-robot1"]["key_exprs"]) == {
@@ -212,15 +221,15 @@ class TestAccessControlRules:
         }  # fmt: skip
         assert policy_subjects(acl, "serve-nav_planner-robot1") == {"nav_planner-robot1"}
         assert policy_subjects(acl, "serve-nav_planner-robot2") == {"router-sim"}
-        assert "query" not in rules["bus"]["messages"] and "declare_queryable" not in rules["bus"]["messages"]
 
     def test_the_world_and_the_sensors_are_the_registrys_simulator_topics(self, tmp_path: Path) -> None:
-        """Only the simulator puts the topics the registry lists it as the publisher of."""
-        rules = {r["id"]: r for r in access_control(topology(tmp_path), SIM_ROUTER)["rules"]}  # type: ignore[attr-defined]
+        """Only the simulator puts the topics the registry lists it as the publisher of; estop, a tool's, any service."""
+        granted = put_grants(access_control(topology(tmp_path), SIM_ROUTER))
         world = {f"auro/{e.key}" for e in registry.topics() if e.publishers == ("simulator",) and not e.per_robot}
-        assert set(rules["only-simulator"]["key_exprs"]) == world >= {"auro/clock", "auro/item_log", "auro/sim/truth"}
         sensors = {f"auro/robot2/{k}" for k in ("odom", "scan", "items", "camera")}
-        assert set(rules["only-robot2-simulator"]["key_exprs"]) == sensors
+        assert world >= {"auro/clock", "auro/item_log", "auro/sim/truth"}
+        assert {k for k, ids in granted.items() if ids == {"publish-simulator"}} >= world | sensors
+        assert granted["auro/estop"] == {"publish-services"}
 
     def test_subjects_bind_the_username_to_the_certificate(self, tmp_path: Path) -> None:
         """With mTLS each subject needs the username and the certificate of one identity; without, the name only."""

@@ -7,19 +7,19 @@ with mutual TLS, a certificate whose common name is the same identity (the proce
 `nav_planner-robot1`). Each router enforces `access_control` on the faces it sees directly:
 its local clients, the links of the robot routers below it, the link of the sim router above.
 
-Access control is deny-by-default and derived from the bus registry (bus_schema/registry.py).
-Every authenticated service may use the namespace, minus explicit deny rules for what it does
-not own (explicit deny beats explicit allow in zenoh): only a key's publishers put it and only a
-queryable's servers declare and answer it (`{robot}/cmd_vel`: `nav_planner-{robot}`; the world
-and each robot's sensors: the simulator), only a robot's own processes (and the simulator, for
-its sensor topics) publish, query or serve under `{robot}/**`, only a process announces its own
-presence and pacing and serves its own `{process}/param/*`, and a queryable whose registry
-callers are `own side` is queried only from the server's side: a robot's params are set only by
-that robot's processes, a fleet process's by the sim host's. A viewer is allow-listed instead: it
-subscribes to everything, watches liveliness and queries what the registry lets anyone call
-(`svc/*`, `*/param/get`), and can publish, serve or declare nothing. A link carries every
-identity behind it, so a router grants a link what any of those identities may do; the router
-on the far side narrows it down to the one process.
+Access control is deny-by-default and allow-listed, derived from the bus registry
+(bus_schema/registry.py): every face may subscribe, watch liveliness and receive on the
+namespace, and what it sends is granted key by key (`grants`), on concrete keys only, since zenoh
+applies a rule only to a message whose key the rule includes (a deny on each key would let a
+wildcard through). A topic is put only by its registry publishers (`{robot}/cmd_vel`:
+`nav_planner-{robot}`; the world and each robot's sensors: the simulator), a queryable served
+only by its servers, a process's presence, pacing and `{process}/param/*` only by itself;
+`{process}/param/get` may be queried by every service and viewer, `param/set` (registry callers:
+own side) and every `{robot}/...` queryable only from the server's side: a robot's params and
+goals by that robot's processes, a fleet process's params by the sim host's. A viewer sends
+nothing but the queries anyone may make (`svc/*`, `*/param/get`). A link carries every identity
+behind it, so a router grants a link what any of those identities may send; the router on the
+far side narrows it down to the one process.
 
     python -m deploy.secure.configs --out /tmp/auro-secure --robots 2 --certs
 """
@@ -254,71 +254,14 @@ class Face:
 
 
 @dataclass(frozen=True)
-class Ownership:
-    """Messages on `keys` that only `owners` may send (relative keys)."""
-
-    id: str
-    keys: tuple[str, ...]
-    messages: tuple[str, ...]
-    owners: frozenset[str]
-
-
-def ownerships(topology: Topology) -> list[Ownership]:
-    """Who alone may put what: the deny rules every router enforces on the faces it sees, from the registry."""
-    return [*_publishers(topology), *_robot_namespaces(topology), *_presence(topology)]
-
-
-def _kind_names(topology: Topology) -> set[str]:
-    """The process kinds of this deployment (`nav_planner` for `nav_planner-{robot}`)."""
-    return {*topology.sim_services, *(name.replace("-{robot}", "") for name in topology.robot_services)}
-
-
-def _publishers(topology: Topology) -> list[Ownership]:
-    """A topic is put only by its publishers, as the registry lists them. A topic whose publishers
-    are no process of this deployment (`estop`: the `auro estop` tool) gets no rule."""
-    kinds = _kind_names(topology)
-    grouped: dict[tuple[str, tuple[str, ...]], list[str]] = {}
-    for entry in registry.topics():
-        publishers = tuple(p for p in entry.publishers if p in kinds)
-        if not publishers or "{participant}" in entry.key or "{process}" in entry.key:
-            continue  # presence and pacing: each process's own (below)
-        for robot in topology.robots if entry.per_robot else ("",):
-            grouped.setdefault((robot, publishers), []).append(entry.instance(robot=robot) if robot else entry.key)
-    return [
-        Ownership("-".join([*([robot] if robot else []), *publishers]), tuple(keys), PUBLISH,
-                  frozenset(registry.process_names(publishers, [robot] if robot else topology.robots)))
-        for (robot, publishers), keys in grouped.items()
-    ]  # fmt: skip
-
-
-def _robot_namespaces(topology: Topology) -> list[Ownership]:
-    """Under `{robot}/**`, registered or not, only the robot's processes and the simulator put."""
-    return [
-        Ownership(f"{robot}-publish", (f"{robot}/**",), PUBLISH, frozenset(topology.robot_processes(robot)) | {SIMULATOR})
-        for robot in topology.robots
-    ]
-
-
-def _presence(topology: Topology) -> list[Ownership]:
-    """Each process's own tokens and pacing (the registry's `{process}` and `{participant}` topics
-    and tokens): only it announces its liveliness and acks its pacing."""
-    own = [e for e in registry.ENTRIES if e.kind is not Kind.QUERYABLE]
-    templates = [e.key for e in own if "{process}" in e.key or "{participant}" in e.key]
-    return [
-        Ownership(f"{process}-presence", tuple(t.format(process=process, participant=process) for t in templates),
-                  PRESENCE, frozenset({process}))
-        for process in topology.service_identities
-    ]  # fmt: skip
-
-
-@dataclass(frozen=True)
 class Grant:
     """Messages on `keys` (relative, concrete) that only faces carrying one of `holders` may send.
 
-    Queries and queryables are allow-listed, not guarded by deny rules: zenoh applies a rule to a
-    message only when the rule's key includes the message's, so a wildcard query (`*/param/set`)
-    or queryable (`**`) slips past a deny on each concrete key, and would reach, or answer for,
-    another robot's planner. A wildcard matches no grant, so it is refused by default."""
+    What a face sends is allow-listed, key by key, rather than guarded by deny rules: zenoh
+    applies a rule to a message only when the rule's key includes the message's, so a wildcard
+    put (`*/cmd_vel`), query (`*/param/set`) or queryable (`**`) slips past a deny on each
+    concrete key and reaches, or answers for, another robot. A wildcard matches no grant, so it
+    is refused by default."""
 
     id: str
     keys: tuple[str, ...]
@@ -326,51 +269,76 @@ class Grant:
     holders: frozenset[str]
 
 
-def grants(topology: Topology) -> list[Grant]:
-    """The queries each identity may send and the queryables it may serve, from the registry.
+def _kind_names(topology: Topology) -> set[str]:
+    """The process kinds of this deployment (`nav_planner` for `nav_planner-{robot}`)."""
+    return {*topology.sim_services, *(name.replace("-{robot}", "") for name in topology.robot_services)}
 
-    Serving: a queryable's servers (its registry publishers), and each process its own
-    `{process}/...` queryables. Calling: the registry's callers. `anyone` and `services` keys
-    may be queried by every service (`anyone` ones by viewers too); `own side` ones, and every
-    `{robot}/...` queryable, only from the server's side: a robot's processes for its robot's
-    (no other robot or the sim host sends it goals or sets its params), the sim host's for a
-    fleet process's. A param set changes how a process drives its robot, and a robot host's
-    processes already drive their own robot (cmd_vel, goals): letting them tune it grants
-    nothing new, while another robot or the sim host could otherwise retune a robot it may not
-    command. An operator identity that may set any robot's params is not modelled."""
+
+def grants(topology: Topology) -> list[Grant]:
+    """What each identity may send, from the registry.
+
+    Putting: a topic's publishers put it (`{robot}/cmd_vel`: `nav_planner-{robot}`; the world
+    and every robot's sensors: the simulator); a topic no process of this deployment publishes
+    (`estop`, the `auro estop` tool's) any service may put; each process holds its own presence
+    tokens and acks its own pacing. Serving: a queryable's servers (its registry publishers), and
+    each process its own `{process}/...` queryables. Calling: the registry's callers. `anyone`
+    and `services` keys may be queried by every service (`anyone` ones by viewers too); `own
+    side` ones, and every `{robot}/...` queryable, only from the server's side: a robot's
+    processes for its robot's (no other robot, nor the sim host, sends it goals or sets its
+    params), the sim host's for a fleet process's. A param set changes how a process drives its
+    robot, and a robot host's processes already drive their own robot (cmd_vel, goals): letting
+    them tune it grants nothing new, while another robot or the sim host could otherwise retune a
+    robot it may not command. An operator identity that may set any robot's params is not modelled."""
     identities = topology.service_identities
+    kinds = _kind_names(topology)
     sides = {robot: frozenset(topology.robot_processes(robot)) for robot in topology.robots}
     sides["sim"] = frozenset(topology.sim_services)
 
     def side_of(process: str) -> str:
         return next(side for side, procs in sides.items() if process in procs)
 
+    puts: dict[str, list[str]] = {"services": [], **{process: [] for process in identities}}
     calls: dict[str, list[str]] = {"viewers": [], "services": [], **{side: [] for side in sides}}
     serves: dict[str, list[str]] = {process: [] for process in identities}
 
-    def add(key: str, servers: Sequence[str], callers: Callers) -> None:
+    def call(key: str, servers: Sequence[str], callers: Callers) -> None:
         servers = [p for p in servers if p in serves]
         for process in servers:
             serves[process].append(key)
         if callers is Callers.ANYONE:
             calls["viewers"].append(key)
-        if callers is Callers.OWN_SIDE or "{robot}" in key:
-            calls.update({side: [*calls[side], key] for side in {side_of(p) for p in servers}})
+        if callers is Callers.OWN_SIDE:
+            for side in sorted({side_of(p) for p in servers}):
+                calls[side].append(key)
         else:
             calls["services"].append(key)
 
-    for entry in registry.queryables():
-        if "{process}" in entry.key:
+    for entry in registry.ENTRIES:
+        own = "{process}" in entry.key or "{participant}" in entry.key
+        if entry.kind is Kind.QUERYABLE:
+            if own:
+                for process in identities:
+                    call(entry.instance(process=process), [process], entry.callers)
+            elif entry.per_robot:  # the robot's own, whatever its callers say (the `{robot}/**` namespace)
+                for robot in topology.robots:
+                    call(entry.instance(robot=robot), registry.process_names(entry.publishers, [robot]), Callers.OWN_SIDE)
+            else:
+                call(entry.key, registry.process_names(entry.publishers, topology.robots), entry.callers)
+        elif own:  # presence and pacing: each process's own
             for process in identities:
-                add(entry.instance(process=process), [process], entry.callers)
-        elif entry.per_robot:
-            for robot in topology.robots:
-                servers = registry.process_names(entry.publishers, [robot])
-                add(entry.instance(robot=robot), servers, Callers.OWN_SIDE)  # the `{robot}/**` rule's
+                puts[process].append(entry.key.format(process=process, participant=process))
+        elif not kinds & set(entry.publishers):
+            puts["services"].append(entry.key)
         else:
-            add(entry.key, registry.process_names(entry.publishers, topology.robots), entry.callers)
+            for robot in topology.robots if entry.per_robot else ("",):
+                key = entry.instance(robot=robot) if robot else entry.key
+                for process in registry.process_names(entry.publishers, [robot] if robot else topology.robots):
+                    if process in puts:
+                        puts[process].append(key)
     holders = {"viewers": frozenset(topology.all_viewers), "services": frozenset(identities), **sides}
-    found = [
+    found = [Grant(f"publish-{who}", tuple(keys), (*PUBLISH, "liveliness_token"), holders.get(who, frozenset({who})))
+             for who, keys in puts.items() if keys]  # fmt: skip
+    found += [
         Grant("watch-services" if who == "viewers" else f"call-{who}", tuple(keys), ("query",), holders[who])
         for who, keys in calls.items()
         if keys
@@ -407,35 +375,18 @@ def access_control(topology: Topology, router: str) -> dict[str, object]:
     """The `access_control` section of `router`'s config."""
     ns = topology.namespace
     local_faces = faces(topology, router)
-    viewers = set(topology.all_viewers)
-    service_faces = [f.id for f in local_faces if not f.carries <= viewers]
-    viewer_faces = [f.id for f in local_faces if f.carries and f.carries <= viewers]
-    # Services send everything on the namespace but queries and queryables (granted below, per
-    # key) and receive everything; deny rules then take back what is another's to put.
-    sends = [m for m in ALL_MESSAGES if m not in ("query", *SERVE)]
+    # Every face watches the namespace and receives everything; what it sends is granted below,
+    # key by key. A viewer holds no grant but the queries the registry lets anyone make.
     rules: list[dict[str, object]] = [
-        _rule("bus", "allow", sends, [f"{ns}/**"], ("ingress",)),
+        _rule("watch", "allow", READ_MESSAGES, [f"{ns}/**"], ("ingress",)),
         _rule("deliver", "allow", ALL_MESSAGES, [f"{ns}/**"], ("egress",)),
     ]
-    policies: list[dict[str, object]] = [{"id": "services", "rules": ["bus", "deliver"], "subjects": service_faces}]
-    if viewer_faces:
-        # Allow-listed: a viewer sends subscriptions, liveliness watches and the queries the
-        # registry lets anyone make (reads without side effects, granted below), and receives
-        # everything; nothing else it sends matches an allow rule.
-        rules.append(_rule("watch", "allow", READ_MESSAGES, [f"{ns}/**"], ("ingress",)))
-        policies.append({"id": "viewers", "rules": ["watch", "deliver"], "subjects": viewer_faces})
+    policies: list[dict[str, object]] = [{"id": "bus", "rules": ["watch", "deliver"], "subjects": [f.id for f in local_faces]}]
     for grant in grants(topology):
         holders = [f.id for f in local_faces if f.carries & grant.holders]
         if holders:
             rules.append(_rule(grant.id, "allow", grant.messages, [f"{ns}/{k}" for k in grant.keys], ("ingress",)))
             policies.append({"id": grant.id, "rules": [grant.id], "subjects": holders})
-    for owned in ownerships(topology):
-        # Deny on ingress only: what a face may send, never what it may watch.
-        barred = [f.id for f in local_faces if not (f.carries & owned.owners)]
-        if not barred:
-            continue
-        rules.append(_rule(f"only-{owned.id}", "deny", owned.messages, [f"{ns}/{k}" for k in owned.keys], ("ingress",)))
-        policies.append({"id": f"only-{owned.id}", "rules": [f"only-{owned.id}"], "subjects": barred})
     return {
         "enabled": True,
         "default_permission": "deny",
