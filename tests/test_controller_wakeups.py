@@ -15,7 +15,7 @@ import asyncio
 import contextlib
 import math
 
-from conftest import settle
+from conftest import wait_matching, wait_queryable
 
 from bus_schema import keys
 from bus_schema.bus import Bus
@@ -115,6 +115,17 @@ Transitions = list[tuple[float, str, str, str]]
 Goals = list[tuple[float, float, str]]
 
 
+async def connected(bus: Bus, world_bus: Bus) -> None:
+    """Wait until the lock-step world reaches the controller's inputs, the controller the world's
+    queryables and the world the controller's acks and transitions."""
+    for rel in (keys.CLOCK, keys.items(ROBOT), keys.pose(ROBOT), keys.ITEM_HOLDERS, keys.nav_status(ROBOT)):
+        await wait_matching(world_bus, rel)
+    for rel in (keys.nav_goal(ROBOT), keys.nav_cancel(ROBOT), keys.SVC_ITEM_ASSESSMENT, keys.SVC_RANDOM_GOAL):
+        await wait_queryable(bus, rel)
+    for rel in (keys.pace(PARTICIPANT), keys.state(ROBOT)):
+        await wait_matching(bus, rel)
+
+
 async def run_scenario(bus: Bus, world_bus: Bus, wake_period: float, sim_seconds: float) -> tuple[Transitions, Goals]:
     world_ = LockStepWorld(world_bus)
     states: list[FsmState] = []
@@ -122,7 +133,7 @@ async def run_scenario(bus: Bus, world_bus: Bus, wake_period: float, sim_seconds
     sub.on_update.append(lambda env: states.append(env.msg))
     settings = ControllerSettings(robot=ROBOT, strategy="seed", query_timeout=2.0, goal_timeout=2.0, wake_period=wake_period)
     controller = Controller(bus, settings)
-    await settle()
+    await connected(bus, world_bus)
     stop = asyncio.Event()
     task = asyncio.create_task(controller.run(stop))
     try:

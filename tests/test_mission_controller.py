@@ -8,7 +8,7 @@ import asyncio
 import contextlib
 
 import pytest
-from conftest import settle
+from conftest import wait_matching, wait_queryable
 
 from bus_schema import keys, world
 from bus_schema.bus import Bus
@@ -73,12 +73,23 @@ class World:
             await asyncio.sleep(0.002)
 
 
-async def run_controller(bus: Bus, world_: World, sim_seconds: float) -> list[FsmState]:
+async def connected(bus: Bus, world_bus: Bus, service: str) -> None:
+    """Wait until the fake world reaches the controller's inputs, the controller the world's
+    queryables and the test's `service`, and the test the controller's transitions."""
+    for rel in (keys.CLOCK, keys.items(ROBOT), keys.pose(ROBOT), keys.ITEM_HOLDERS, keys.nav_status(ROBOT)):
+        await wait_matching(world_bus, rel)
+    for rel in (keys.nav_goal(ROBOT), keys.nav_cancel(ROBOT), service):
+        await wait_queryable(bus, rel)
+    await wait_matching(bus, keys.state(ROBOT))
+
+
+async def run_controller(bus: Bus, world_: World, sim_seconds: float, service: str) -> list[FsmState]:
+    """Run the controller against `world_` for `sim_seconds`; `service`: the one the test serves."""
     states: list[FsmState] = []
     bus_sub = world_.bus.latest(keys.state(ROBOT), FsmState)
     bus_sub.on_update.append(lambda env: states.append(env.msg))
     controller = Controller(bus, ControllerSettings(robot=ROBOT, strategy="seed", query_timeout=0.3, goal_timeout=1.0))
-    await settle()
+    await connected(bus, world_.bus, service)
     stop = asyncio.Event()
     task = asyncio.create_task(controller.run(stop))
     try:
@@ -97,7 +108,7 @@ class TestControllerService:
         """Seen items are assessed, the goal lands at the geometric item position, and transitions are published."""
         fake = World(bus2, [GREEN])
         bus2.serve(keys.SVC_ITEM_ASSESSMENT, ItemAssessmentRequest, assess)
-        states = await run_controller(bus, fake, 1.5)
+        states = await run_controller(bus, fake, 1.5, keys.SVC_ITEM_ASSESSMENT)
         assert fake.goals, "no goal reached the navigator"
         goal = fake.goals[0]
         distance = world.FOCAL_LENGTH * world.ITEM_DIAMETER / GREEN.diameter
@@ -117,7 +128,7 @@ class TestControllerService:
         """With no item assessment service the controller retries, then searches via the random goal service."""
         fake = World(bus2, [GREEN])
         bus2.serve(keys.SVC_RANDOM_GOAL, RandomGoalRequest, lambda r: RandomGoalReply(x=r.x + 1.0, y=r.y, yaw=0.0))
-        states = await run_controller(bus, fake, 4.0)
+        states = await run_controller(bus, fake, 4.0, keys.SVC_RANDOM_GOAL)
         assert fake.goals, [(s.previous, s.state, s.reason) for s in states]
         assert fake.goals[0].behaviour == "SEARCH"
         assert (fake.goals[0].x, fake.goals[0].y) == (-2.0, 0.5)

@@ -6,7 +6,7 @@ import asyncio
 from collections.abc import Callable
 
 import pytest
-from conftest import settle
+from conftest import wait_matching, wait_queryable
 
 from bus_schema import keys
 from bus_schema.bus import Bus, QueryTimeout
@@ -71,12 +71,20 @@ async def until(predicate: Callable[[], bool], timeout: float = 5.0) -> None:
     await asyncio.wait_for(_wait(), timeout)
 
 
+async def connected(navigator: Bus, client: Bus) -> None:
+    """Wait until the client reaches the navigator's queryables and the navigator its subscriptions."""
+    for rel in (keys.nav_goal(ROBOT), keys.nav_cancel(ROBOT)):
+        await wait_queryable(client, rel)
+    for rel in (keys.nav_status(ROBOT), keys.nav_feedback(ROBOT)):
+        await wait_matching(navigator, rel)
+
+
 class TestNavClient:
     async def test_goal_feedback_and_result(self, bus: Bus, bus2: Bus) -> None:
         """A goal is accepted, its feedback is tracked by id, and its final status arrives."""
         nav = FakeNavigator(bus)
         client = NavClient(bus2, ROBOT)
-        await settle()
+        await connected(bus, bus2)
         goal = NavGoal(goal_id=client.new_goal_id("item"), x=1.0, y=0.5, xy_tolerance=0.06)
         response = await client.send_goal(goal)
         assert response.accepted
@@ -94,7 +102,7 @@ class TestNavClient:
         """A late ACTIVE after the final status does not reopen the goal."""
         nav = FakeNavigator(bus)
         client = NavClient(bus2, ROBOT)
-        await settle()
+        await connected(bus, bus2)
         gid = client.new_goal_id()
         await client.send_goal(NavGoal(goal_id=gid, x=0.0, y=0.0))
         nav.status(gid, NavState.ABORTED, NavReason.NO_VALID_PATH)
@@ -108,7 +116,7 @@ class TestNavClient:
         """A refused goal says why; a cancel reaches the navigator and ends the goal CANCELED."""
         nav = FakeNavigator(bus)
         client = NavClient(bus2, ROBOT)
-        await settle()
+        await connected(bus, bus2)
         refused = await client.send_goal(NavGoal(goal_id=client.new_goal_id(), x=6.0, y=0.0))
         assert not refused.accepted and refused.reason == "GOAL_OCCUPIED"
         gid = client.new_goal_id()
