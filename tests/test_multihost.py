@@ -39,6 +39,12 @@ SIM_ADDR = "10.200.1.1"
 SIM_ENDPOINT = f"tls/{SIM_ADDR}:7447"
 ROBOT_PORT = 7448  # each robot host's own router, on its namespace's loopback
 MARKER = b"acl-probe-robot1"
+# Controls on keys robot1's controller may send (the ACL grants registry keys only): its FSM state,
+# which only the recorder reads, marked so that the observer tells them from the real states, and
+# its own param/get, which the real controller serves too.
+CONTROL = b"acl-probe-control"
+CONTROL_KEY = "auro/robot1/state"
+CONTROL_QUERY = "auro/controller-robot1/param/get"
 MISSION_TIMEOUT = 240.0  # [s] wall, generous on a loaded 2-core machine
 PROBE_TIMEOUT = 120.0  # [s] wall
 
@@ -210,19 +216,19 @@ def _session(args: argparse.Namespace) -> Any:
 
 
 def _send(args: argparse.Namespace) -> int:
-    """Robot1's credentials: serve robot2/nav/goal (forbidden) then svc/acl_probe (allowed); then
-    over and over publish a control, a forbidden robot2/cmd_vel, a control, until stopped."""
+    """Robot1's controller's credentials: serve robot2/nav/goal (forbidden) then its own param/get
+    (allowed); then over and over publish a control, a forbidden robot2/cmd_vel, a control, until stopped."""
     session = _session(args)
     forbidden_goal = session.declare_queryable("auro/robot2/nav/goal", lambda q: q.reply(q.key_expr, MARKER))
-    control_q = session.declare_queryable("auro/svc/acl_probe", lambda q: q.reply(q.key_expr, b"control"))
+    control_q = session.declare_queryable(CONTROL_QUERY, lambda q: q.reply(q.key_expr, CONTROL))
     twist = json.dumps({"stamp": 0.0, "linear_x": 0.5, "angular_z": 0.0, "probe": MARKER.decode()}).encode()
     deadline = time.monotonic() + PROBE_TIMEOUT
     i = 0
     while time.monotonic() < deadline:
-        session.put("auro/robot1/acl_probe", json.dumps({"i": i}).encode())
+        session.put(CONTROL_KEY, json.dumps({"i": i, "probe": CONTROL.decode()}).encode())
         session.put("auro/robot2/cmd_vel", twist)
         i += 1
-        session.put("auro/robot1/acl_probe", json.dumps({"i": i}).encode())
+        session.put(CONTROL_KEY, json.dumps({"i": i, "probe": CONTROL.decode()}).encode())
         i += 1
         time.sleep(0.2)
     del forbidden_goal, control_q
@@ -235,7 +241,9 @@ def _observe(args: argparse.Namespace) -> int:
     counts = {"controls": 0, "forbidden": 0, "cmd_vel": 0}
     enough = threading.Event()
 
-    def on_control(_sample: object) -> None:
+    def on_control(sample: object) -> None:
+        if CONTROL not in sample.payload.to_bytes():  # type: ignore[attr-defined]
+            return  # the real controller's state
         counts["controls"] += 1
         if counts["controls"] >= 10:
             enough.set()
@@ -245,7 +253,7 @@ def _observe(args: argparse.Namespace) -> int:
         if MARKER in sample.payload.to_bytes():  # type: ignore[attr-defined]
             counts["forbidden"] += 1
 
-    subs = [session.declare_subscriber("auro/robot1/acl_probe", on_control),
+    subs = [session.declare_subscriber(CONTROL_KEY, on_control),
             session.declare_subscriber("auro/robot2/cmd_vel", on_cmd_vel)]  # fmt: skip
     enough.wait(PROBE_TIMEOUT - 10)
     time.sleep(1.0)  # the forbidden samples sent between the last controls would be here by now
@@ -262,7 +270,7 @@ def _query(args: argparse.Namespace) -> int:
     result = {"control_replies": 0, "goal_replies": 0, "goal_replies_from_robot1": 0}
     deadline = time.monotonic() + PROBE_TIMEOUT - 10
     while not result["control_replies"] and time.monotonic() < deadline:
-        for reply in session.get("auro/svc/acl_probe", timeout=1.0):
+        for reply in session.get(CONTROL_QUERY, timeout=1.0):
             result["control_replies"] += reply.ok is not None
     # The forbidden queryable was declared before the control one on the same link: were it let
     # through, it would be known here by now. Ask until robot2's own planner (up by now or soon) answers.
