@@ -17,7 +17,8 @@ import pybullet as pb
 
 from bus_schema import world
 from simulator import broadphase, raycast
-from simulator.render import FULL, Rect, RenderStats, window_projection, windowed_image
+from simulator.detection import Detection
+from simulator.render import FULL, Rect, Renderer, RenderStats, window_projection, windowed_detections, windowed_image
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -28,6 +29,9 @@ HIDDEN_Z = -5.0  # held items are parked under the floor [m]
 BODY_Z = (0.0, world.BODY_HEIGHT)  # robot body box vertical extent [m]
 NEAR, FAR = 0.01, 12.0  # camera clip planes [m]
 MAX_RAY_BATCH = 16000  # pybullet refuses batches above 16384 rays
+# [m] beyond the farthest item point of a window, occluders are still drawn: depth-buffer
+# precision, and pybullet's cylinder mesh against the true cylinder.
+OCCLUDER_SLACK = 0.02
 
 
 def _quat(yaw: float) -> tuple[float, float, float, float]:
@@ -106,6 +110,12 @@ class Arena:
         }
         self.item_bodies: dict[int, int] = {}
         self._item_colour: dict[int, str] = {}
+        self._item_places: dict[int, tuple[float, float, bool]] = {}  # place_item's arguments
+        # Item scene only: the bodies that can hide an item (obstacles; robots are added on
+        # use), and whether the renderer draws each of those and each item, and in what colour.
+        self._obstacles: list[tuple[int, world.Box | world.Cylinder]] = []
+        self._drawn: dict[int, bool] = {}
+        self._rgba: dict[int, list[float]] = {}
         vfov = 2.0 * math.atan(math.tan(world.CAMERA_HFOV / 2) * world.CAMERA_HEIGHT / world.CAMERA_WIDTH)
         self._projection = pb.computeProjectionMatrixFOV(
             math.degrees(vfov), world.CAMERA_WIDTH / world.CAMERA_HEIGHT, NEAR, FAR, physicsClientId=c
@@ -190,10 +200,12 @@ class Arena:
             0.0, -1, self._item_vis[colour], (0.0, 0.0, HIDDEN_Z), physicsClientId=self.client
         )
         self._item_colour[item_id] = colour
+        self._item_places[item_id] = (0.0, 0.0, False)
 
     def place_item(self, item_id: int, x: float, y: float, visible: bool) -> None:
         z = world.ITEM_Z if visible else HIDDEN_Z
         pb.resetBasePositionAndOrientation(self.item_bodies[item_id], (x, y, z), _quat(0.0), physicsClientId=self.client)
+        self._item_places[item_id] = (x, y, visible)
 
     # --- rays -----------------------------------------------------------------------------
 
@@ -275,11 +287,15 @@ class Arena:
         image = np.asarray(rgba, dtype=np.uint8).reshape(rect.height, rect.width, 4)
         return np.ascontiguousarray(image[:, :, :3])
 
+    def _items_in_view(self) -> tuple[list[int], FloatArray]:
+        """Ids and world centres (N x 3) [m] of the items placed above the floor."""
+        ids = [item_id for item_id, (_, _, visible) in self._item_places.items() if visible]
+        centres = [(self._item_places[i][0], self._item_places[i][1], world.ITEM_Z) for i in ids]
+        return ids, np.array(centres, dtype=np.float64).reshape(-1, 3)
+
     def item_centres(self) -> FloatArray:
-        """World centres (N x 3) [m] of the item spheres above the floor, as pybullet holds them."""
-        centres = [pb.getBasePositionAndOrientation(body, physicsClientId=self.client)[0] for body in self.item_bodies.values()]
-        out = np.array(centres, dtype=np.float64).reshape(-1, 3)
-        return out[out[:, 2] > HIDDEN_Z / 2]
+        """World centres (N x 3) [m] of the item spheres above the floor, as placed."""
+        return self._items_in_view()[1]
 
     def _item_scene(self) -> Arena:
         """A second client holding only the bodies that can be in front of an item as seen from
@@ -287,7 +303,7 @@ class Arena:
         never are (the camera is above the floor and every item; the items lie inside the walls'
         convex interior, and a camera pushed into a wall looks out of it), so rendering without
         them leaves every item pixel as it is and saves their costly fill (the floor costs most
-        of a frame). Robot and item poses are copied over on every use."""
+        of a frame). Robot and item poses are copied over when they changed since the last use."""
         if self._scene is None:
             scene = Arena(len(self.robot_ids), self.with_obstacles)
             c = scene.client
@@ -300,25 +316,95 @@ class Arena:
             for uid in [pb.getBodyUniqueId(n, physicsClientId=c) for n in range(pb.getNumBodies(physicsClientId=c))]:
                 if uid not in keep:
                     pb.removeBody(uid, physicsClientId=c)
+            scene._obstacles = [
+                (i, s)
+                for i, s in zip(scene.static_ids, world.static_shapes(self.with_obstacles), strict=True)
+                if s not in world.walls()
+            ]
+            for body, shape in scene._obstacles:
+                scene._rgba[body] = [*shape.colour, 1.0]
+            for body in scene.robot_ids:
+                scene._rgba[body] = [*MAGENTA, 1.0]
+            scene._drawn = dict.fromkeys(scene._rgba, True)
             self._scene = scene
         scene = self._scene
         for item_id, colour in self._item_colour.items():
             if item_id not in scene.item_bodies:
                 scene.add_item(item_id, colour)
-        for mine, theirs in (
-            *zip(self.robot_ids, scene.robot_ids, strict=True),
-            *((self.item_bodies[k], b) for k, b in scene.item_bodies.items()),
-        ):
-            pos, orn = pb.getBasePositionAndOrientation(mine, physicsClientId=self.client)
-            pb.resetBasePositionAndOrientation(theirs, pos, orn, physicsClientId=scene.client)
+                scene._rgba[scene.item_bodies[item_id]] = [*ITEM_RGB[colour], 1.0]
+                scene._drawn[scene.item_bodies[item_id]] = True
+        for index, pose in enumerate(self._poses):
+            if scene._poses[index] != pose:
+                scene.place_robot(index, *pose)
+        for item_id, place in self._item_places.items():
+            if scene._item_places[item_id] != place:
+                scene.place_item(item_id, *place)
         return scene
+
+    def _draw_only(self, bodies: set[int] | None) -> None:
+        """Item scene: the renderer draws `bodies` (None: all) of the items and occluders and
+        skips the others (TinyRenderer skips a shape whose alpha is 0; every drawn body costs
+        it, even out of view, and every pixel it covers costs more than an empty one)."""
+        for body, drawn in self._drawn.items():
+            wanted = bodies is None or body in bodies
+            if drawn != wanted:
+                rgba = self._rgba[body] if wanted else [*self._rgba[body][:3], 0.0]
+                pb.changeVisualShape(body, -1, rgbaColor=rgba, physicsClientId=self.client)
+                self._drawn[body] = wanted
+
+    def _occluders_within(self, eye: Sequence[float], reach: float) -> set[int]:
+        """Item scene: the obstacles and robots some point of which lies within `reach` [m] of
+        `eye` (the others are farther than everything nearer than `reach`: they cannot hide it)."""
+        bx, by = world.BODY_SIZE
+        robots = [
+            (body, world.Box(*broadphase.body_centre(*pose), bx / 2, by / 2, pose[2], world.BODY_HEIGHT, MAGENTA, "robot"))
+            for body, pose in zip(self.robot_ids, self._poses, strict=True)
+        ]
+        x, y, z = (np.array([v]) for v in eye)
+        near = set()
+        for body, shape in (*self._obstacles, *robots):
+            across = max(0.0, float(shape.sdf(x, y)[0]))
+            up = max(0.0, float(z[0]) - shape.height, -float(z[0]))
+            if math.hypot(across, up) <= reach:
+                near.add(body)
+        return near
+
+    def _windowed(
+        self, pose: tuple[float, float, float], stats: RenderStats
+    ) -> tuple[tuple[float, float, float, float], FloatArray, Renderer]:
+        start = stats.clock()
+        scene = self._item_scene()
+        ids, centres = self._items_in_view()
+        camera = self.camera_pose(pose)
+        eye = np.array(camera[:3])
+
+        def draw(rect: Rect, items: Sequence[int] | None) -> npt.NDArray[np.uint8]:
+            if items is None:
+                scene._draw_only(None)
+            else:
+                # Only occluders nearer than the window's farthest item point can change its
+                # item pixels; in the others' pixels an item colour never shows either way.
+                reach = float(np.linalg.norm(centres[list(items)] - eye, axis=1).max()) + world.ITEM_DIAMETER / 2
+                bodies = {scene.item_bodies[ids[i]] for i in items}
+                scene._draw_only(bodies | scene._occluders_within(camera[:3], reach + OCCLUDER_SLACK))
+            return scene.render(pose, rect)
+
+        stats.sync += stats.clock() - start
+        return camera, centres, draw
 
     def render_items(self, pose: tuple[float, float, float], stats: RenderStats | None = None) -> npt.NDArray[np.uint8] | None:
         """An image on which `detection.detect_items` finds what it finds on `render(pose)`, for
         a fraction of the cost: None when no item can be in view; else the windows around the
         items (or, where windows do not pay, the whole frame) rendered from the item scene
-        (`_item_scene`: same item pixels, no floor or walls) on a floor-grey canvas."""
-        scene = self._item_scene()
-        return windowed_image(
-            self.camera_pose(pose), self.item_centres(), world.ITEM_DIAMETER / 2, lambda rect: scene.render(pose, rect), stats
-        )
+        (`_item_scene`: same item pixels, no floor or walls; in each window only the items
+        whose image lies in it) on a floor-grey canvas."""
+        stats = stats if stats is not None else RenderStats()
+        camera, centres, draw = self._windowed(pose, stats)
+        return windowed_image(camera, centres, world.ITEM_DIAMETER / 2, draw, stats)
+
+    def item_detections(self, pose: tuple[float, float, float], stats: RenderStats | None = None) -> list[Detection]:
+        """`detection.detect_items(render(pose))` from `render_items`' windows: the detector's
+        colour masks computed on the windows alone and traced in their bounding rectangle."""
+        stats = stats if stats is not None else RenderStats()
+        camera, centres, draw = self._windowed(pose, stats)
+        return windowed_detections(camera, centres, world.ITEM_DIAMETER / 2, draw, stats)

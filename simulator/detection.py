@@ -70,21 +70,35 @@ def _detection(cx: float, cy: float, r: float, colour: Colour) -> Detection:
 # --- render pipeline ---------------------------------------------------------------------
 
 
-def colour_mask(hsv: npt.NDArray[np.uint8], colour: Colour) -> npt.NDArray[np.uint8]:
-    mask: npt.NDArray[np.uint8] = np.zeros(hsv.shape[:2], dtype=np.uint8)
+COLOURS = (Colour.RED, Colour.GREEN, Colour.BLUE)  # the order detections come in
+
+Mask = npt.NDArray[np.uint8]
+
+
+def colour_mask(hsv: npt.NDArray[np.uint8], colour: Colour) -> Mask:
+    """255 where `hsv` passes `colour`'s thresholds, else 0 (the union of its hue bands)."""
+    mask: Mask | None = None
     for lo, hi in HUE_RANGES[colour]:
-        band = cv2.inRange(hsv, (lo, S_RANGE[0], V_RANGE[0]), (hi, S_RANGE[1], V_RANGE[1]))
-        mask = np.asarray(cv2.bitwise_or(mask, band), dtype=np.uint8)
+        band = np.asarray(cv2.inRange(hsv, (lo, S_RANGE[0], V_RANGE[0]), (hi, S_RANGE[1], V_RANGE[1])), dtype=np.uint8)
+        mask = band if mask is None else np.asarray(cv2.bitwise_or(mask, band), dtype=np.uint8)
+    assert mask is not None
     return mask
 
 
-def detect_items(rgb: npt.NDArray[np.uint8]) -> list[Detection]:
-    """Items seen in an RGB image (H x W x 3, row 0 at the top), in colour order RED, GREEN, BLUE."""
+def colour_masks(rgb: npt.NDArray[np.uint8]) -> tuple[Mask, ...]:
+    """The detector's threshold mask of each of COLOURS for an RGB image (or part of one)."""
     hsv: npt.NDArray[np.uint8] = np.asarray(cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV), dtype=np.uint8)
-    height, width = rgb.shape[:2]
+    return tuple(colour_mask(hsv, colour) for colour in COLOURS)
+
+
+def detect_in_masks(masks: Sequence[Mask], origin: tuple[int, int] = (0, 0), size: tuple[int, int] = (W, H)) -> list[Detection]:
+    """`detect_items` from the colour masks of a `size` (width, height) image, or of the part of
+    it at `origin` (x, y) [px] outside which every mask is empty: findContours traces the same
+    contours there (raster order is kept within the part) at the same image coordinates."""
+    width, height = size
     found: list[Detection] = []
-    for colour in (Colour.RED, Colour.GREEN, Colour.BLUE):
-        contours, _ = cv2.findContours(colour_mask(hsv, colour), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    for colour, mask in zip(COLOURS, masks, strict=True):
+        contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE, offset=origin)
         for contour in contours:
             bx, by, bw, bh = cv2.boundingRect(contour)
             if bx <= 0 or by <= 0 or bx + bw >= width or by + bh >= height:
@@ -95,6 +109,12 @@ def detect_items(rgb: npt.NDArray[np.uint8]) -> list[Detection]:
             (cx, cy), r = cv2.minEnclosingCircle(contour)
             found.append(_detection(cx, cy, r, colour))
     return found
+
+
+def detect_items(rgb: npt.NDArray[np.uint8]) -> list[Detection]:
+    """Items seen in an RGB image (H x W x 3, row 0 at the top), in colour order RED, GREEN, BLUE."""
+    height, width = rgb.shape[:2]
+    return detect_in_masks(colour_masks(rgb), (0, 0), (width, height))
 
 
 # --- analytic ("fast") pipeline ------------------------------------------------------------

@@ -249,10 +249,9 @@ class Simulation:
 
     def detect_windowed(self, robot_id: str) -> list[detection.Detection]:
         """`detection.detect_items` on the camera image rendered only where items can be
-        (`Arena.render_items`); nothing is rendered when no item can be in view."""
+        (`Arena.item_detections`); nothing is rendered when no item can be in view."""
         start = time.thread_time()
-        image = self.arena.render_items(self.robot(robot_id).pose, self.render_stats)
-        found = [] if image is None else detection.detect_items(image)
+        found = self.arena.item_detections(self.robot(robot_id).pose, self.render_stats)
         self.render_stats.seconds += time.thread_time() - start
         return found
 

@@ -6,16 +6,19 @@ home patch and robots are yellow, cyan and magenta, OpenCV hues 30, 90 and 150, 
 red 0-10/170-180, green 45-85 and blue 110-130 bands, at every shade). So a frame with no item
 in view is not rendered at all; otherwise only rectangles around the items' exact image
 bounding boxes (plus a margin) are, each through an off-centre projection matrix that puts
-the full frame's pixels of that rectangle into the window, and pasted onto a floor-grey canvas
-for the unchanged `detection.detect_items`. `windowed_image` checks that no item-coloured
-pixel lies on a window edge inside the image (a blob cut by a window edge could pass for a
-whole one); if one does, it renders the full frame. Pure numpy and OpenCV; the caller supplies
-the renderer (`Arena.render_items`).
+the full frame's pixels of that rectangle into the window, drawing only the items whose image
+lies in it (the renderer pays for every body it draws and every pixel one covers). The
+detector's colour masks are computed on the windows alone and traced in their bounding
+rectangle, which gives what `detection.detect_items` gives on the windows pasted on a
+floor-grey canvas (`Frame.image`). `render_frame` checks that no item-coloured pixel lies on a
+window edge inside the image (a blob cut by a window edge could pass for a whole one); if one
+does, it renders the full frame. Pure numpy and OpenCV; the caller supplies the renderer
+(`Arena.item_detections`).
 """
-
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -97,7 +100,15 @@ def _tan_range(forward: float, side: float, radius: float) -> tuple[float, float
 def sphere_rects(
     camera: tuple[float, float, float, float], centres: npt.NDArray[np.float64], radius: float, margin: int = MARGIN
 ) -> list[Rect] | None:
-    """Window per sphere (world centres N x 3, common radius [m]) that holds its image plus
+    """`indexed_rects` without the sphere indices."""
+    indexed = indexed_rects(camera, centres, radius, margin)
+    return None if indexed is None else [rect for _, rect in indexed]
+
+
+def indexed_rects(
+    camera: tuple[float, float, float, float], centres: npt.NDArray[np.float64], radius: float, margin: int = MARGIN
+) -> list[tuple[int, Rect]] | None:
+    """(index into `centres`, window) per sphere (world centres N x 3, common radius [m]) that holds its image plus
     `margin` [px], clipped to the image; spheres out of view or around the camera (see
     INSIDE_INVISIBLE) get none. None when a sphere near the camera plane could be in view: only
     the full frame bounds it then.
@@ -110,8 +121,8 @@ def sphere_rects(
     pc = detection.to_camera(camera, centres)
     half_h, half_v = math.atan(W / 2 / F), math.atan(H / 2 / F)
     ch, sh, cv, sv = math.cos(half_h), math.sin(half_h), math.cos(half_v), math.sin(half_v)
-    rects: list[Rect] = []
-    for fwd, left, up in pc.tolist():
+    rects: list[tuple[int, Rect]] = []
+    for index, (fwd, left, up) in enumerate(pc.tolist()):
         if fwd * fwd + left * left + up * up < (INSIDE_INVISIBLE * radius) ** 2:
             continue
         if fwd <= radius + NEAR_CLEARANCE:
@@ -134,7 +145,7 @@ def sphere_rects(
         x0, x1 = max(0, math.floor(u0) - margin), min(W, math.ceil(u1) + 1 + margin)
         y0, y1 = max(0, math.floor(v0) - margin), min(H, math.ceil(v1) + 1 + margin)
         if x0 < x1 and y0 < y1:
-            rects.append(Rect(x0, y0, x1, y1))
+            rects.append((index, Rect(x0, y0, x1, y1)))
     return rects
 
 
@@ -159,16 +170,32 @@ def merge_rects(rects: Sequence[Rect], slack: int = MERGE_SLACK) -> list[Rect]:
     return sorted(out, key=lambda r: (r.y0, r.x0))
 
 
+@dataclass(frozen=True)
+class Window:
+    """A rectangle to render and the spheres (indices into the caller's centres) whose image
+    lies in it: no other sphere has a pixel there, so only these need drawing."""
+
+    rect: Rect
+    items: tuple[int, ...]
+
+
+def plan(camera: tuple[float, float, float, float], centres: npt.NDArray[np.float64], radius: float) -> list[Window] | None:
+    """The windows to render for spheres at `centres`: [] when none can be in view, None when
+    the full frame is needed (a sphere at the camera, or windows covering most of the image)."""
+    indexed = indexed_rects(camera, centres, radius)
+    if indexed is None:
+        return None
+    rects = merge_rects([rect for _, rect in indexed])
+    if sum(r.area for r in rects) > FULL_FRAME_SHARE * W * H:
+        return None
+    # Touching rectangles were merged, so each sphere's lies in exactly one window.
+    return [Window(w, tuple(i for i, r in indexed if r.touches(w))) for w in rects]
+
+
 def plan_windows(camera: tuple[float, float, float, float], centres: npt.NDArray[np.float64], radius: float) -> list[Rect] | None:
-    """The windows to render for items at `centres`: [] when none can be in view, None when the
-    full frame is needed (a sphere at the camera, or windows covering most of the image)."""
-    rects = sphere_rects(camera, centres, radius)
-    if rects is None:
-        return None
-    windows = merge_rects(rects)
-    if sum(r.area for r in windows) > FULL_FRAME_SHARE * W * H:
-        return None
-    return windows
+    """`plan`'s rectangles."""
+    windows = plan(camera, centres, radius)
+    return None if windows is None else [w.rect for w in windows]
 
 
 def item_coloured(rgb: Image) -> npt.NDArray[np.bool_]:
@@ -180,33 +207,40 @@ def item_coloured(rgb: Image) -> npt.NDArray[np.bool_]:
     return mask
 
 
-def edge_clear(window: Image, rect: Rect) -> bool:
-    """No item-coloured pixel on the window's outermost rows and columns, except those on the
-    image border (where `detect_items` drops a touching blob either way)."""
-    edges = [
-        line
-        for inside, line in (
-            (rect.y0 > 0, window[0]),
-            (rect.y1 < H, window[-1]),
-            (rect.x0 > 0, window[:, 0]),
-            (rect.x1 < W, window[:, -1]),
-        )
-        if inside
-    ]
-    return not edges or not item_coloured(np.concatenate(edges)[None, :, :]).any()
+def edge_clear(masks: Sequence[detection.Mask], rect: Rect) -> bool:
+    """No pixel of the window's colour `masks` on its outermost rows and columns, except those
+    on the image border (where `detect_items` drops a touching blob either way)."""
+    union = masks[0]
+    for mask in masks[1:]:
+        union = np.asarray(cv2.bitwise_or(union, mask), dtype=np.uint8)
+    sides = ((rect.y0 > 0, np.s_[0]), (rect.y1 < H, np.s_[-1]), (rect.x0 > 0, np.s_[:, 0]), (rect.x1 < W, np.s_[:, -1]))
+    return not any(union[edge].any() for inside, edge in sides if inside)
 
 
 @dataclass
 class RenderStats:
-    """What the windowed camera did, for benchmarks: frames by outcome, pixels rendered."""
+    """What the windowed camera did, for benchmarks: frames by outcome, render calls and pixels,
+    and the calling thread's CPU time by phase [s]."""
 
     skipped: int = 0  # no item in view: nothing rendered
     windowed: int = 0
     full: int = 0  # planned full frames (an item at the camera, windows covering most of it)
     fallback: int = 0  # a window edge cut an item-coloured blob: the full frame was rendered
     windows: int = 0
+    calls: int = 0  # renderer calls, windows and full frames
     pixels: int = 0
     seconds: float = 0.0  # CPU time of the calling thread, rendering and detecting [s]
+    # CPU time by phase, only when `timed` (reading the thread's clock costs about 20 us here):
+    timed: bool = False
+    sync: float = 0.0  # [s] item positions and the render scene brought up to date
+    planning: float = 0.0  # [s] projecting the spheres, planning windows
+    rendering: float = 0.0  # [s] renderer calls
+    pasting: float = 0.0  # [s] windows into the detector's input
+    detecting: float = 0.0  # [s] colour masks, edge checks, contours
+
+    def clock(self) -> float:
+        """The calling thread's CPU time [s] when timing phases, else 0."""
+        return time.thread_time() if self.timed else 0.0
 
     @property
     def frames(self) -> int:
@@ -218,37 +252,119 @@ class RenderStats:
         return self.pixels / (self.frames * FULL.area) if self.frames else 0.0
 
 
-def windowed_image(
+# (rect, the spheres to draw: indices into the centres, None for all) -> the rect's RGB pixels
+Renderer = Callable[[Rect, Sequence[int] | None], Image]
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One rendered camera frame: `windows` (rect, RGB pixels, colour masks) on floor grey, or
+    the `full` image where windows did not serve."""
+
+    windows: tuple[tuple[Rect, Image, tuple[detection.Mask, ...]], ...] = ()
+    full: Image | None = None
+
+    def image(self) -> Image:
+        if self.full is not None:
+            return self.full
+        canvas = np.full((H, W, 3), CANVAS_GREY, dtype=np.uint8)
+        for rect, window, _ in self.windows:
+            canvas[rect.y0 : rect.y1, rect.x0 : rect.x1] = window
+        return canvas
+
+    def detections(self, stats: RenderStats | None = None) -> list[detection.Detection]:
+        """`detect_items(self.image())`: for windows, their masks pasted into the bounding
+        rectangle of all of them (grey is in no mask) and traced there."""
+        stats = stats if stats is not None else RenderStats()
+        if self.full is not None:
+            start = stats.clock()
+            found = detection.detect_items(self.full)
+            stats.detecting += stats.clock() - start
+            return found
+        start = stats.clock()
+        box = self.windows[0][0]
+        for rect, _, _ in self.windows[1:]:
+            box = box.union(rect)
+        masks = [np.zeros((box.height, box.width), dtype=np.uint8) for _ in detection.COLOURS]
+        for rect, _, window_masks in self.windows:
+            for mask, part in zip(masks, window_masks, strict=True):
+                mask[rect.y0 - box.y0 : rect.y1 - box.y0, rect.x0 - box.x0 : rect.x1 - box.x0] = part
+        pasted = stats.clock()
+        found = detection.detect_in_masks(masks, (box.x0, box.y0))
+        stats.pasting += pasted - start
+        stats.detecting += stats.clock() - pasted
+        return found
+
+
+def render_frame(
     camera: tuple[float, float, float, float],
     centres: npt.NDArray[np.float64],
     radius: float,
-    render: Callable[[Rect], Image],
+    render: Renderer,
     stats: RenderStats | None = None,
-) -> Image | None:
-    """The image `detect_items` needs for items at `centres` (sphere `radius` [m]): None when no
-    item can be in view (the detector would find nothing), else a W x H canvas holding the
-    rendered windows on floor grey, or the full frame `render(FULL)` where windows do not pay
-    or a window's edge check failed."""
+) -> Frame | None:
+    """What `detect_items` needs for spheres at `centres` (`radius` [m]): None when no sphere can
+    be in view (the detector would find nothing), else the windows around them, each drawn with
+    its own spheres only, or the full frame with all of them where windows do not pay or a
+    window's edge check failed."""
     stats = stats if stats is not None else RenderStats()
-    windows = plan_windows(camera, centres, radius)
+    start = stats.clock()
+    windows = plan(camera, centres, radius)
+    stats.planning += stats.clock() - start
     if windows is not None and not windows:
         stats.skipped += 1
         return None
     if windows is not None:
-        canvas = np.full((H, W, 3), CANVAS_GREY, dtype=np.uint8)
-        for n, rect in enumerate(windows):
-            window = render(rect)
-            stats.pixels += rect.area
-            if not edge_clear(window, rect):
+        done: list[tuple[Rect, Image, tuple[detection.Mask, ...]]] = []
+        for n, window in enumerate(windows):
+            start = stats.clock()
+            pixels = render(window.rect, window.items)
+            checked = stats.clock()
+            masks = detection.colour_masks(pixels)
+            clear = edge_clear(masks, window.rect)
+            stats.rendering += checked - start
+            stats.detecting += stats.clock() - checked
+            stats.calls += 1
+            stats.pixels += window.rect.area
+            if not clear:
                 stats.windows += n + 1
                 stats.fallback += 1
                 break
-            canvas[rect.y0 : rect.y1, rect.x0 : rect.x1] = window
+            done.append((window.rect, pixels, masks))
         else:
             stats.windows += len(windows)
             stats.windowed += 1
-            return canvas
+            return Frame(tuple(done))
     else:
         stats.full += 1
+    start = stats.clock()
+    full = render(FULL, None)
+    stats.rendering += stats.clock() - start
+    stats.calls += 1
     stats.pixels += FULL.area
-    return render(FULL)
+    return Frame(full=full)
+
+
+def windowed_image(
+    camera: tuple[float, float, float, float],
+    centres: npt.NDArray[np.float64],
+    radius: float,
+    render: Renderer,
+    stats: RenderStats | None = None,
+) -> Image | None:
+    """`render_frame`'s image: None when no sphere can be in view, else a W x H canvas holding
+    the windows on floor grey, or the full frame."""
+    frame = render_frame(camera, centres, radius, render, stats)
+    return None if frame is None else frame.image()
+
+
+def windowed_detections(
+    camera: tuple[float, float, float, float],
+    centres: npt.NDArray[np.float64],
+    radius: float,
+    render: Renderer,
+    stats: RenderStats | None = None,
+) -> list[detection.Detection]:
+    """`detect_items` on `windowed_image`, from the windows' colour masks alone."""
+    frame = render_frame(camera, centres, radius, render, stats)
+    return [] if frame is None else frame.detections(stats)

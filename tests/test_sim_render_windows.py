@@ -7,7 +7,7 @@ import base64
 import math
 import random
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 
 import cv2
 import numpy as np
@@ -98,6 +98,28 @@ class TestWindows:
             checked += 1
         assert checked > 30
 
+    def test_each_sphere_in_view_is_drawn_in_the_one_window_holding_its_image(self, sim: Simulation) -> None:
+        """A window lists exactly the spheres whose image rectangle lies in it, and every
+        sphere with a rectangle is listed once: the spheres left out have no pixel there."""
+        rng = random.Random(17)
+        centres = sim.arena.item_centres()
+        checked = 0
+        for _ in range(200):
+            pose = free_pose(rng, [])
+            cam = sim.arena.camera_pose(pose)
+            windows = render.plan(cam, centres, RADIUS)
+            indexed = render.indexed_rects(cam, centres, RADIUS)
+            if not windows or indexed is None:
+                continue
+            listed = sorted(i for w in windows for i in w.items)
+            assert listed == sorted(i for i, _ in indexed)
+            for w in windows:
+                for i, r in indexed:
+                    inside = w.rect.x0 <= r.x0 and r.x1 <= w.rect.x1 and w.rect.y0 <= r.y0 and r.y1 <= w.rect.y1
+                    assert (i in w.items) == inside
+            checked += 1
+        assert checked > 50
+
     def test_spheres_out_of_view_need_no_render_and_one_at_the_camera_the_full_frame(self) -> None:
         """Behind the camera or outside the field of view: no window; at the camera plane: None."""
         cam = (0.0, 0.0, world.CAMERA_POSITION[2], 0.0)
@@ -114,12 +136,16 @@ class TestWindowedImage:
     def run(self, full: np.ndarray) -> tuple[np.ndarray | None, render.RenderStats, list[Rect]]:
         asked: list[Rect] = []
 
-        def fake(rect: Rect) -> np.ndarray:
+        def fake(rect: Rect, items: Sequence[int] | None) -> np.ndarray:
             asked.append(rect)
+            assert items == ((0,) if rect != FULL else None)
             return full[rect.y0 : rect.y1, rect.x0 : rect.x1].copy()
 
         stats = render.RenderStats()
-        return render.windowed_image(self.CAM, self.ITEM, RADIUS, fake, stats), stats, asked
+        image = render.windowed_image(self.CAM, self.ITEM, RADIUS, fake, stats)
+        first = list(asked)
+        assert render.windowed_detections(self.CAM, self.ITEM, RADIUS, fake) == detect_items(full)
+        return image, stats, first
 
     def test_windows_are_pasted_on_grey(self) -> None:
         """An item inside its window is pasted at its place; everything else is floor grey."""
@@ -140,6 +166,29 @@ class TestWindowedImage:
         image, stats, asked = self.run(full)
         assert asked == [rect, FULL] and stats.fallback == 1
         assert image is not None and (image == full).all()
+
+
+class TestMaskParts:
+    def test_tracing_a_part_of_the_masks_finds_what_the_whole_image_finds(self) -> None:
+        """detect_in_masks on the masks of the part of an image holding every coloured pixel,
+        placed at its origin, reports what detect_items reports on the whole image, in the same
+        order: discs of each colour, touching ones, ones cut by the image border."""
+        rng = random.Random(23)
+        for n in range(60):
+            image = np.full((H, W, 3), render.CANVAS_GREY, dtype=np.uint8)
+            for _ in range(rng.randint(1, 6)):
+                rgb = rng.choice([(255, 0, 0), (0, 255, 0), (0, 0, 255), (200, 0, 10)])
+                cv2.circle(image, (rng.randint(-20, W + 20), rng.randint(-20, H + 20)), rng.randint(5, 60), rgb, -1)
+            coloured = render.item_coloured(image)
+            if not coloured.any():
+                continue
+            rows, cols = np.nonzero(coloured)
+            # The part's bounding rectangle, grown by a random margin (its own border holds no
+            # coloured pixel unless it is the image's).
+            x0, y0 = max(0, cols.min() - rng.randint(1, 9)), max(0, rows.min() - rng.randint(1, 9))
+            x1, y1 = min(W, cols.max() + 1 + rng.randint(1, 9)), min(H, rows.max() + 1 + rng.randint(1, 9))
+            part = detection.colour_masks(np.ascontiguousarray(image[y0:y1, x0:x1]))
+            assert detection.detect_in_masks([np.ascontiguousarray(m) for m in part], (x0, y0)) == detect_items(image), n
 
 
 class TestSceneColours:
