@@ -13,7 +13,7 @@ from collections.abc import AsyncIterator, Iterator
 from pathlib import Path
 
 import pytest
-from conftest import ROOT, settle, stop_group
+from conftest import ROOT, stop_group, wait_queryable
 
 from bus_schema import keys
 from bus_schema.bus import Bus, QueryError, QueryTimeout
@@ -44,11 +44,11 @@ PEER = textwrap.dedent(
 
     async def body(bus, stop):
         if a.role == "publish":
-            probe = bus.session.declare_publisher(bus.key(keys.odom("robot1")))
+            # The test's subscriptions are in place once they match: no sample is published before.
+            probes = [bus.session.declare_publisher(bus.key(rel)) for rel in (keys.odom("robot1"), "done")]
             deadline = time.monotonic() + 10
-            while not getattr(probe.matching_status, "matching", False) and time.monotonic() < deadline:
+            while not all(p.matching_status.matching for p in probes) and time.monotonic() < deadline:
                 await asyncio.sleep(0.02)
-            await asyncio.sleep(0.2)
             for i in range(a.count):
                 bus.publish(keys.odom("robot1"), Odometry(stamp=float(i), x=0.0, y=0.0, yaw=0.0, linear_x=0.1, angular_z=0.0))
                 if i % 20 == 19:
@@ -94,7 +94,6 @@ class TestPubSub:
         """A reliable subscription receives every message of another process, in order."""
         sub = bus.reliable(keys.odom("robot1"), Odometry, maxsize=1000)
         done = bus.latest("done", Clock)
-        await settle()
         start_peer(peers, proc_env, tmp_path / "pub.log", "publish", "--name", "pub")
         await done.first(30)
         stamps = [env.msg.stamp for env in iter(sub.get_nowait, None)]
@@ -107,7 +106,6 @@ class TestPubSub:
         """A latest subscription not read during a burst holds only the burst's last message."""
         sub = bus.latest(keys.odom("robot1"), Odometry)
         done = bus.latest("done", Clock)
-        await settle()
         start_peer(peers, proc_env, tmp_path / "pub.log", "publish", "--name", "pub")
         await done.first(30)
         assert sub.received == 200
@@ -122,7 +120,6 @@ class TestPubSub:
         """A full reliable queue keeps its newest `maxsize` messages in order and counts the drops."""
         sub = bus.reliable(keys.odom("robot1"), Odometry, maxsize=50)
         done = bus.latest("done", Clock)
-        await settle()
         start_peer(peers, proc_env, tmp_path / "pub.log", "publish", "--name", "pub")
         await done.first(30)
         assert len(sub) == 50
@@ -136,7 +133,7 @@ async def server(
 ) -> AsyncIterator[None]:
     start_peer(peers, proc_env, tmp_path / "server.log", "serve", "--name", "server")
     await wait_alive(bus, "server")
-    await settle()
+    await wait_queryable(bus, "svc/swap")
     yield
 
 

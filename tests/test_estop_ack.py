@@ -11,7 +11,7 @@ import asyncio
 import subprocess
 import sys
 
-from conftest import ROOT, settle, stop_group
+from conftest import ROOT, stop_group, wait_queryable
 from test_nav_control import KinematicSim
 from test_nav_integration import Stack, stack_factory  # noqa: F401  (the fixture, used by name)
 
@@ -74,7 +74,7 @@ class TestEStopOnTheBus:
         await alive.wait_for(lambda tokens: token not in tokens, 10)
         stack.spawn("nav-restarted", "services.nav_planner", "--robot", ROBOT, "--robots", "1")
         await alive.wait_for(lambda tokens: token in tokens, 60)
-        await settle()
+        await wait_queryable(bus, keys.nav_goal(ROBOT))
 
         twists = bus.reliable(keys.cmd_vel(ROBOT), Twist, maxsize=10_000)
         assert (await stack.goal(ROBOT, NavGoal(goal_id="after", x=2.0, y=-2.0))).accepted

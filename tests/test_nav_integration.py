@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
-from conftest import ROOT, settle, stop_group
+from conftest import ROOT, stop_group, wait_matching, wait_queryable
 
 from bus_schema import keys, world
 from bus_schema.bus import Bus, Envelope, QueryError
@@ -122,7 +122,8 @@ class Stack:
             self.spawn(f"nav-{r}", "services.nav_planner", "--robot", r, "--robots", n)
         wanted = {keys.alive(f"{s}-{r}") for r in self.ids for s in ("pose", "nav_planner")}
         await alive.wait_for(lambda tokens: wanted <= tokens, 60)
-        await settle()
+        for r in self.ids:  # a service declares its queryables before its token; the goals need them
+            await wait_queryable(self.bus, keys.nav_goal(r))
         self.spawn("simulator", "simulator", "--robots", n, "--seed", "3", "--duration", str(duration), "--speed", "max",
                    "--await-participants", n, *sim_args)  # fmt: skip
         for r in self.ids:
@@ -289,7 +290,9 @@ class TestNavPlannerAlone:
             await alive.wait_for(lambda t: keys.alive("nav_planner-robot1") in t, 30)
             twists = bus.reliable(keys.cmd_vel("robot1"), Twist)
             status = bus.reliable(keys.nav_status("robot1"), NavStatus)
-            await settle()
+            # Our clock reaches the planner once it matches; the router hands the planner our
+            # subscriptions before the clock we publish after declaring them.
+            await wait_matching(bus, keys.CLOCK)
             t = 0.0
             bus.publish(keys.CLOCK, ClockMsg(stamp=t))
             first = (await twists.recv(10)).msg

@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import ROOT, settle, stop_group
+from conftest import ROOT, stop_group, wait_matching
 from test_nav_integration import Stack, spawn
 
 from bus_schema import keys, world
@@ -30,7 +30,9 @@ class TestPoseService:
             alive = bus.alive(keys.ALL_ALIVE)
             await alive.wait_for(lambda t: keys.alive("pose-robot2") in t, 30)
             poses = bus.reliable(keys.pose("robot2"), RobotPose)
-            await settle()
+            # Our odometry reaches the service once its subscription matches; the router hands the
+            # service our pose subscription before the odometry we send after declaring it.
+            await wait_matching(bus, keys.odom("robot2"))
             bus.put_raw(keys.odom("robot2"), b'{"stamp": "nan"')
             bus.put_raw(keys.odom("robot2"), b'{"stamp": 1.0, "x": 1e9, "y": 0, "yaw": 0, "linear_x": 0, "angular_z": 0}')
             for i, (x, y, yaw) in enumerate([(0.0, 0.0, 0.0), (1.0, 0.5, math.pi / 2)]):
