@@ -20,6 +20,7 @@ from collections.abc import Callable, Coroutine, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import uvloop
 import zenoh
 
 from bus_schema import keys
@@ -231,6 +232,28 @@ async def serve_composed(process: str, parts: Sequence[Part]) -> int:
     return 0
 
 
+EVENT_LOOP_ENV = "AURO_EVENT_LOOP"  # "uvloop" (the default) or "asyncio" (the standard library's)
+
+
+def event_loop_factory() -> Callable[[], asyncio.AbstractEventLoop] | None:
+    """The event loop every process runs on: uvloop's (libuv), unless $AURO_EVENT_LOOP says
+    `asyncio`. Every sample a service receives costs a loop wake-up from zenoh's thread, and
+    uvloop's (an eventfd) and its scheduling cost less than the standard selector loop's
+    self-pipe; the order of callbacks, timers and tasks is the same. None: the standard loop."""
+    choice = os.environ.get(EVENT_LOOP_ENV, "uvloop")
+    if choice == "asyncio":
+        return None
+    if choice != "uvloop":
+        raise ValueError(f"${EVENT_LOOP_ENV} must be uvloop or asyncio, got {choice!r}")
+    return uvloop.new_event_loop
+
+
+def run_loop(main: Coroutine[Any, Any, int]) -> int:
+    """`asyncio.run(main)` on the loop of `event_loop_factory`."""
+    with asyncio.Runner(loop_factory=event_loop_factory()) as runner:
+        return runner.run(main)
+
+
 def run(settings: ZenohSettings, process: str, main: Callable[[Bus, asyncio.Event], Coroutine[Any, Any, None]]) -> int:
     """Entry point helper for `main()` functions: runs the loop, returns the exit code (or,
     inside `collecting()`, only records the service and returns 0)."""
@@ -238,5 +261,5 @@ def run(settings: ZenohSettings, process: str, main: Callable[[Bus, asyncio.Even
         _collected.append(Part(settings, process, main))
         return 0
     with contextlib.suppress(KeyboardInterrupt):
-        return asyncio.run(serve_forever(settings, process, main))
+        return run_loop(serve_forever(settings, process, main))
     return 130

@@ -15,7 +15,6 @@ service stays the default.
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
 import importlib
 import sys
@@ -119,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     runtime.setup_logging(name)
     with contextlib.suppress(KeyboardInterrupt):
-        return asyncio.run(runtime.serve_composed(name, parts))
+        return runtime.run_loop(runtime.serve_composed(name, parts))
     return 130
 
 
