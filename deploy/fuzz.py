@@ -321,9 +321,9 @@ def field_strategy(tp: Any, constraints: list[Any] | None = None) -> st.SearchSt
             return st.from_regex(b["pattern"], fullmatch=True)
         lo, hi = b.get("min_length", 0), b.get("max_length", 64)
         text = st.text(min_size=lo, max_size=min(hi, 16))
-        longest = min(hi, _LONGEST_TEXT)
+        longest_text = min(hi, _LONGEST_TEXT)
         wide = st.just("\u00e9\u2603" * (min(hi, 64) // 2)).filter(lambda t: len(t) >= lo)  # non-ASCII
-        return st.one_of(text, st.just("x" * longest), wide)
+        return st.one_of(text, st.just("x" * longest_text), wide)
     return st.from_type(tp)
 
 
