@@ -145,7 +145,7 @@ class TestHostViewerAcl:
         topology = configs.Topology(robots=ROBOTS, cert_dir=tmp_path, host_viewers=True)
         acl = configs.access_control(topology, "router-robot1")
         held = {str(p["id"]) for p in acl["policies"] if "viewer-robot1" in p["subjects"]}  # type: ignore[attr-defined]
-        assert held == {"bus", "watch-services"}  # watch and receive; query only what anyone may
+        assert held == {"bus", "watch-services", "history", "history-readers"}  # watch, receive, query what anyone may
         assert "publish-nav_planner-robot1" not in held
         assert "viewer-robot2" not in topology.local_identities("router-robot1")
         assert topology.router_of("viewer-robot2") == "router-robot2"

@@ -36,6 +36,7 @@ from bus_schema.messages import (
 from bus_schema.messages import (
     ItemAssessmentReply,
     ItemAssessmentRequest,
+    ItemLog,
     NavGoal,
     NavGoalResponse,
     Odometry,
@@ -484,6 +485,18 @@ class TestParameters:
 
 
 class TestSecureMission:
+    async def test_a_late_reader_gets_the_kept_item_log_across_the_hosts(self, deployment: Deployment) -> None:
+        """The simulator's kept item log reaches the logger and robot1's controller that subscribe
+        after it was put: zenoh-ext's history keys (`item_log/@adv/...`) are granted too."""
+        log = ItemLog(stamp=1.0, red_count=1, green_count=0, blue_count=0, total_count=1, red_value=5, green_value=0,
+                      blue_value=0, total_value=5)  # fmt: skip
+        async with buses(deployment, "simulator") as (sim,):
+            sim.publish_kept(keys.ITEM_LOG, log, history=5)
+            async with buses(deployment, "logger", "controller-robot1") as (logger, controller):
+                for reader in (logger, controller):
+                    got = await reader.reliable(keys.ITEM_LOG, ItemLog, history=5).recv(ARRIVAL)
+                    assert got.msg == log
+
     async def test_commands_and_odometry_cross_the_hosts(self, deployment: Deployment) -> None:
         """cmd_vel goes planner -> simulator and odometry simulator -> pose and planner, typed, through three routers."""
         async with buses(deployment, "simulator", "nav_planner-robot1", "pose-robot1") as (sim, planner, pose):

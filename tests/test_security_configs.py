@@ -176,10 +176,12 @@ class TestAccessControlRules:
         assert policy_subjects(acl, "bus") == {f.id for f in faces(topo, SIM_ROUTER)}
         assert isinstance(acl["rules"], list) and isinstance(acl["policies"], list)
         rules = {r["id"]: r for r in acl["rules"]}
-        assert rules["watch"]["key_exprs"] == rules["deliver"]["key_exprs"] == ["fleet/**"]
+        assert rules["watch"]["key_exprs"] == rules["deliver"]["key_exprs"]
+        assert rules["watch"]["key_exprs"] == ["fleet/**", "fleet/item_log/@adv/**", "fleet/sim/estop/@adv/**"]
         assert set(rules["watch"]["messages"]) == {"declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"}
         assert rules["deliver"]["flows"] == ["egress"]
-        assert {p["id"] for p in acl["policies"] if "viewer" in p["subjects"]} == {"bus", "watch-services"}
+        held = {p["id"] for p in acl["policies"] if "viewer" in p["subjects"]}
+        assert held == {"bus", "watch-services", "history", "history-readers"}  # reads: queries and a reader's token
         assert {"fleet/svc/item_assessment", "fleet/svc/random_goal", "fleet/simulator/param/get"} <= set(
             rules["watch-services"]["key_exprs"]
         )
@@ -208,12 +210,14 @@ class TestAccessControlRules:
         assert policy_subjects(sim, "watch-services") == {"viewer"}
 
     def test_what_a_face_sends_is_granted_on_concrete_keys_only(self, tmp_path: Path) -> None:
-        """No grant holds a wildcard (zenoh would let `*/param/set` past a deny on each key); each
+        """No grant holds a wildcard but in a kept key's history space (zenoh would let `*/param/set`
+        past a deny on each key); each
         process serves its own param queryables, the planner its robot's NavigateToPose."""
         topo = topology(tmp_path)
         acl = access_control(topo, "router-robot1")
         grants = [r for r in acl["rules"] if r["id"] not in ("deliver", "watch")]  # type: ignore[attr-defined]
-        assert grants and all("*" not in k for r in grants for k in r["key_exprs"])
+        # Wildcards only inside a kept key's own history space (`item_log/@adv/**`).
+        assert grants and all("*" not in k.split("/@adv/")[0] for r in grants for k in r["key_exprs"])
         rules = {r["id"]: r for r in acl["rules"]}  # type: ignore[attr-defined]
         assert set(rules["serve-nav_planner-robot1"]["key_exprs"]) == {
             "auro/robot1/nav/goal", "auro/robot1/nav/cancel",
@@ -228,7 +232,7 @@ class TestAccessControlRules:
         world = {f"auro/{e.key}" for e in registry.topics() if e.publishers == ("simulator",) and not e.per_robot}
         sensors = {f"auro/robot2/{k}" for k in ("odom", "scan", "items", "camera")}
         assert world >= {"auro/clock", "auro/item_log", "auro/sim/truth"}
-        assert {k for k, ids in granted.items() if ids == {"publish-simulator"}} >= world | sensors
+        assert {k for k, ids in granted.items() if ids <= {"publish-simulator", "keep-simulator"}} >= world | sensors
         assert granted["auro/estop"] == {"publish-services"}
 
     def test_subjects_bind_the_username_to_the_certificate(self, tmp_path: Path) -> None:

@@ -17,9 +17,10 @@ only by its servers, a process's presence, pacing and `{process}/param/*` only b
 `{process}/param/get` may be queried by every service and viewer, `param/set` (registry callers:
 own side) and every `{robot}/...` queryable only from the server's side: a robot's params and
 goals by that robot's processes, a fleet process's params by the sim host's. A viewer sends
-nothing but the queries anyone may make (`svc/*`, `*/param/get`). A link carries every identity
-behind it, so a router grants a link what any of those identities may send; the router on the
-far side narrows it down to the one process.
+nothing but the queries anyone may make (`svc/*`, `*/param/get`); a kept topic's history
+(zenoh-ext's `{key}/@adv/...` keys) is granted to its publisher and its readers. A link carries
+every identity behind it, so a router grants a link what any of those identities may send; the
+router on the far side narrows it down to the one process.
 
     python -m deploy.secure.configs --out /tmp/auro-secure --robots 2 --certs
 """
@@ -37,7 +38,7 @@ from pathlib import Path
 
 from bus_schema import registry
 from bus_schema.keys import DEFAULT_NAMESPACE
-from bus_schema.registry import Callers, Kind
+from bus_schema.registry import Callers, Delivery, Kind
 from bus_schema.zconfig import DEFAULT_PORT
 from deploy import procfile
 from deploy.secure.certs import make_certs
@@ -343,7 +344,44 @@ def grants(topology: Topology) -> list[Grant]:
         for who, keys in calls.items()
         if keys
     ]
-    return found + [Grant(f"serve-{p}", tuple(keys), SERVE, frozenset({p})) for p, keys in serves.items() if keys]
+    found += [Grant(f"serve-{p}", tuple(keys), SERVE, frozenset({p})) for p, keys in serves.items() if keys]
+    return found + _kept(topology, holders["viewers"] | holders["services"])
+
+
+ADV = "@adv"  # zenoh-ext's advanced pub/sub: `{key}/@adv/pub/{zid}/{eid}/_`, `{key}/@adv/sub/...`
+
+
+def kept_keys(topology: Topology) -> list[tuple[str, list[str]]]:
+    """The concrete keys whose delivery keeps history (`Delivery.KEPT`), each with its publishers."""
+    found = []
+    for entry in registry.topics():
+        if entry.delivery is not Delivery.KEPT:
+            continue
+        for robot in topology.robots if entry.per_robot else ("",):
+            key = entry.instance(robot=robot) if robot else entry.key
+            found.append((key, registry.process_names(entry.publishers, [robot] if robot else topology.robots)))
+    return found
+
+
+def _kept(topology: Topology, everyone: frozenset[str]) -> list[Grant]:
+    """A kept key's publisher (zenoh-ext's AdvancedPublisher) announces itself, heartbeats and
+    serves its cache under `{key}/@adv/pub/**` and answers with the samples on `{key}`; any reader
+    announces itself under `{key}/@adv/sub/**` and asks `{key}/@adv/**` for the history. A
+    verbatim chunk such as `@adv` is matched by no `**`, so these need rules of their own; the
+    wildcards stay inside the one key's history."""
+    publishers: dict[str, list[str]] = {}
+    queries, tokens = [], []
+    for key, owners in kept_keys(topology):
+        for process in owners:
+            publishers.setdefault(process, []).extend([f"{key}/{ADV}/pub/**", key])
+        queries.append(f"{key}/{ADV}/**")
+        tokens.append(f"{key}/{ADV}/sub/**")
+    history = (*PUBLISH, "liveliness_token", *SERVE)
+    found = [Grant(f"keep-{p}", tuple(keys), history, frozenset({p})) for p, keys in publishers.items()]
+    if queries:
+        found += [Grant("history", tuple(queries), ("query",), everyone),
+                  Grant("history-readers", tuple(tokens), ("liveliness_token",), everyone)]  # fmt: skip
+    return found
 
 
 def faces(topology: Topology, router: str) -> list[Face]:
@@ -377,9 +415,10 @@ def access_control(topology: Topology, router: str) -> dict[str, object]:
     local_faces = faces(topology, router)
     # Every face watches the namespace and receives everything; what it sends is granted below,
     # key by key. A viewer holds no grant but the queries the registry lets anyone make.
+    space = [f"{ns}/**", *(f"{ns}/{key}/{ADV}/**" for key, _ in kept_keys(topology))]
     rules: list[dict[str, object]] = [
-        _rule("watch", "allow", READ_MESSAGES, [f"{ns}/**"], ("ingress",)),
-        _rule("deliver", "allow", ALL_MESSAGES, [f"{ns}/**"], ("egress",)),
+        _rule("watch", "allow", READ_MESSAGES, space, ("ingress",)),
+        _rule("deliver", "allow", ALL_MESSAGES, space, ("egress",)),
     ]
     policies: list[dict[str, object]] = [{"id": "bus", "rules": ["watch", "deliver"], "subjects": [f.id for f in local_faces]}]
     for grant in grants(topology):
