@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 import pytest
 import zenoh
-from conftest import ROOT, settle, stop_group
+from conftest import ROOT, stop_group, wait_matching
 
 from bus_schema import keys, registry, world
 from bus_schema.bus import Bus
@@ -46,6 +46,18 @@ def start_recorder(out: Path, env: dict[str, str]) -> subprocess.Popen[bytes]:
         [sys.executable, "-m", "services.recorder", "--out", str(out), "--robots", "2"],
         cwd=ROOT, env=env, start_new_session=True, stderr=subprocess.PIPE,
     )  # fmt: skip
+
+
+TRAFFIC = (
+    keys.pose_10hz("robot1"), keys.pose_10hz("robot2"), keys.SIM_TRUTH, keys.scan("robot1"), keys.items("robot1"),
+    keys.nav_plan("robot1"), keys.camera("robot1"), keys.ITEM_LOG, keys.state("robot1"),
+)  # fmt: skip
+
+
+async def recorder_subscribed(bus: Bus) -> None:
+    """Wait until every key of `publish_mission_traffic` matches the recorder's subscriptions."""
+    for rel in TRAFFIC:
+        await wait_matching(bus, rel)
 
 
 def publish_mission_traffic(bus: Bus, t0: float, marker: str) -> None:
@@ -119,8 +131,8 @@ class TestScene:
 
 class TestSubscriptions:
     # What the recorder subscribed to before its keys came from the registry.
-    BEFORE: ClassVar[set[str]] = {"*/pose_10hz", "sim/truth", "*/nav/plan", "*/scan", "robot1/items", "robot2/items", "*/camera", "*/state",
-              "item_log"}  # fmt: skip
+    BEFORE: ClassVar[set[str]] = {"*/pose_10hz", "sim/truth", "*/nav/plan", "*/scan", "robot1/items", "robot2/items",
+                                  "*/camera", "*/state", "item_log"}  # fmt: skip
 
     def test_the_recorder_reads_what_the_registry_says_it_reads(self) -> None:
         """Its subscriptions are the keys it had before, and they match a mission's keys of exactly the
@@ -155,9 +167,8 @@ class TestRecorderProcess:
         proc = start_recorder(tmp_path, proc_env)
         try:
             await alive.wait_for(lambda t: keys.alive("recorder") in t, timeout=20)
-            await settle()
+            await recorder_subscribed(bus)
             publish_mission_traffic(bus, 1.0, "before-crash")
-            await settle()
             await _wait_file_growth(tmp_path / "recording.rrd")
         finally:
             proc.send_signal(signal.SIGKILL) if proc.poll() is None else None
@@ -169,9 +180,9 @@ class TestRecorderProcess:
         proc = start_recorder(tmp_path, proc_env)
         try:
             await alive.wait_for(lambda t: keys.alive("recorder") in t, timeout=20)
-            await settle()
+            await recorder_subscribed(bus)
             publish_mission_traffic(bus, 10.0, "after-restart")
-            await settle()
+            await _wait_file_growth(tmp_path / "recording.rrd")  # received and written before the stop
         finally:
             code = stop_group(proc)
         assert code == 0, proc.stderr.read().decode() if proc.stderr else ""

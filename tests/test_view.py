@@ -30,7 +30,7 @@ import numpy as np
 import numpy.typing as npt
 import psutil
 import pytest
-from conftest import ROOT, free_port, settle, stop_group, wait_port
+from conftest import ROOT, free_port, stop_group, wait_matching, wait_port
 
 from bus_schema import keys
 from bus_schema.bus import Bus
@@ -208,7 +208,8 @@ async def _recorder_up(bus: Bus, proc: subprocess.Popen[bytes], web_port: int) -
     alive = bus.alive(keys.alive("recorder"))
     await alive.wait_for(lambda t: keys.alive("recorder") in t, timeout=30)
     wait_port(web_port, timeout=30)
-    await settle()
+    for rel in (keys.SIM_TRUTH, keys.pose_10hz("robot1")):  # what publish_robots sends
+        await wait_matching(bus, rel)
     assert proc.poll() is None
 
 
