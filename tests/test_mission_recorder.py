@@ -147,7 +147,8 @@ class TestSubscriptions:
             assert matched == expected, entry.key
 
     async def test_start_subscribes_to_each_key_with_its_registry_type(self, bus: Bus, tmp_path: Path) -> None:
-        """Recorder.start subscribes to the registry's keys, each decoded as the registry's message type."""
+        """Recorder.start subscribes to the registry's keys, each decoded as the registry's message type,
+        poses first."""
         recorder = Recorder(bus, RecorderSettings(out=tmp_path, robots=2))
         made: list[tuple[str, type]] = []
         recorder.subscribe = lambda rel, message_type, _handler: made.append((rel, message_type))  # type: ignore[method-assign]
@@ -156,6 +157,9 @@ class TestSubscriptions:
         finally:
             recorder.close()
         assert sorted(made, key=str) == sorted(subscriptions(("robot1", "robot2")), key=str)
+        # The order of before, too: a drain dispatches in it, and scans are drawn from the latest pose.
+        assert [rel for rel, _ in made] == ["*/pose_10hz", "sim/truth", "*/nav/plan", "*/scan", "robot1/items", "robot2/items",
+                                            "*/camera", "*/state", "item_log"]  # fmt: skip
         by_key = {registry.lookup(rel.replace("*", "robot1")): message_type for rel, message_type in made}
         assert all(entry is not None and entry.message is message_type for entry, message_type in by_key.items())
 

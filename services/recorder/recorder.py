@@ -253,7 +253,10 @@ class Recorder:
             FsmState: self.on_state,
             ItemLog: self.on_item_log,
         }
-        for rel, message_type in subscriptions(world.robot_ids(self.settings.robots)):
+        # In the handlers' order: one drain of the inbox hands samples over in subscription order,
+        # and a scan is drawn in the map frame from its robot's latest pose, so poses come first.
+        order = list(handlers)
+        for rel, message_type in sorted(subscriptions(world.robot_ids(self.settings.robots)), key=lambda s: order.index(s[1])):
             self.subscribe(rel, message_type, handlers[message_type])
 
     # --- the arena -----------------------------------------------------------------------------
