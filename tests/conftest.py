@@ -192,6 +192,14 @@ async def wait_alive(bus: Bus, *processes: str, timeout: float = WAIT) -> None:
         raise AssertionError(f"not alive after {timeout:g} s: {sorted(wanted - watch.tokens)}") from None
 
 
+async def wait_token(bus: Bus, rel: str, timeout: float = WAIT) -> None:
+    """Wait until `bus` sees the liveliness token `rel` (e.g. `keys.alive_pace(...)`)."""
+    try:
+        await bus.alive(rel).wait_for(lambda tokens: rel in tokens, timeout)
+    except TimeoutError:
+        raise AssertionError(f"no liveliness token {rel} after {timeout:g} s") from None
+
+
 async def quiet_period(seconds: float = 0.3) -> None:
     """A fixed wait for tests asserting that something does NOT arrive: no event marks an
     absence, so they give a sample that was wrongly let through this long to show up."""

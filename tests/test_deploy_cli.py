@@ -10,7 +10,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from conftest import ROOT, free_port, settle
+from conftest import ROOT, free_port, wait_matching
 
 from bus_schema import keys
 from bus_schema.bus import Bus
@@ -162,12 +162,12 @@ class TestEstop:
         return subprocess.run(argv, cwd=ROOT, env=env, capture_output=True, text=True, timeout=60, check=False)
 
     async def test_estop_without_a_simulator_is_sent_but_fails_clearly(
-        self, bus: Bus, router_port: int, proc_env: dict[str, str]
+        self, bus: Bus, bus2: Bus, router_port: int, proc_env: dict[str, str]
     ) -> None:
         """With a router but no simulator, `auro estop on` publishes an engaged EStop yet exits 1:
         nobody acknowledged it (the simulator's acknowledgement is tested in test_estop_ack)."""
         sub = bus.reliable(keys.ESTOP, EStop)
-        await settle()
+        await wait_matching(bus2, keys.ESTOP)  # the router has it: the CLI, joining later, is told at once
         on = self.estop(proc_env, router_port, "on", "--timeout", "1.5")
         assert on.returncode == 1, on.stdout
         assert "no simulator acknowledged" in on.stderr and on.stdout == ""

@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import ROOT, settle, stop_group
+from conftest import ROOT, stop_group, wait_matching
 
 from bus_schema import keys
 from bus_schema.bus import Bus
@@ -70,7 +70,8 @@ class TestNavPlannerBlind:
         alive = bus.alive(keys.alive("nav_planner-robot1"))
         try:
             await alive.wait_for(bool, 60)
-            await settle()
+            for rel in (keys.CLOCK, keys.odom("robot1"), keys.pose("robot1"), keys.scan("robot1")):  # what World sends
+                await wait_matching(bus, rel)
             world = World(bus)
             await world.run(1.0)
             goal = NavGoal(goal_id="g1", x=-1.0, y=0.0, xy_tolerance=0.25)

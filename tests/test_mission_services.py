@@ -10,7 +10,7 @@ from collections.abc import Iterator
 
 import pytest
 import zenoh
-from conftest import ROOT, settle, stop_group
+from conftest import ROOT, stop_group, wait_queryable
 
 from bus_schema import keys, world
 from bus_schema.bus import Bus, QueryError
@@ -43,7 +43,8 @@ def services(proc_env: dict[str, str]) -> Iterator[list[subprocess.Popen[bytes]]
 async def wait_alive(bus: Bus, *processes: str) -> None:
     watch = bus.alive(keys.ALL_ALIVE)
     await watch.wait_for(lambda tokens: all(keys.alive(p) in tokens for p in processes), timeout=20)
-    await settle()
+    for rel in (keys.SVC_ITEM_ASSESSMENT, keys.SVC_RANDOM_GOAL):  # what they serve
+        await wait_queryable(bus, rel)
 
 
 class TestServiceProcesses:

@@ -8,12 +8,13 @@ import base64
 import math
 import subprocess
 import sys
+from collections.abc import Iterable
 from typing import Any
 
 import cv2
 import numpy as np
 import pytest
-from conftest import ROOT, settle, stop_group
+from conftest import ROOT, stop_group, wait_matching, wait_token
 
 from bus_schema import keys
 from bus_schema.bus import Bus
@@ -63,8 +64,19 @@ async def drive_paced(bus: Bus, clock: Clock, until: float, command: Any) -> Non
         await clock.sleep_until(min(until, round(tick + 0.1, 9)))
 
 
+async def declared(witness: Bus, rels: Iterable[str], participant: str | None = None) -> None:
+    """Wait until the router holds the test's subscriptions on `rels` (and its pace token):
+    `witness`, another session, sees them, so the simulator, joining later, is told at once."""
+    for rel in rels:
+        await wait_matching(witness, rel)
+    if participant is not None:
+        await wait_token(witness, keys.alive_pace(participant))
+
+
 class TestSimulatorProcess:
-    async def test_publishes_every_key_obeys_cmd_vel_and_exits_at_duration(self, bus: Bus, proc_env: dict[str, str]) -> None:
+    async def test_publishes_every_key_obeys_cmd_vel_and_exits_at_duration(
+        self, bus: Bus, bus2: Bus, proc_env: dict[str, str]
+    ) -> None:
         """Two robots: robot1 driven at 0.2 m/s moves ~0.2 m per second, robot2 stays put,
         every simulator key carries data, and the process exits 0 with a final truth at 3 s."""
         subs = {
@@ -81,7 +93,7 @@ class TestSimulatorProcess:
             per_robot[f"items-{rid}"] = bus.latest(keys.items(rid), ItemList)
         alive = bus.alive(keys.alive("simulator"))
         clock = Clock(bus, participant="test-driver")  # paced: the simulator waits for us
-        await settle()
+        await declared(bus2, [sub.rel for sub in (*subs.values(), *per_robot.values())], "test-driver")
         proc = start_simulator(proc_env, "--robots", "2", "--duration", "3", "--speed", "max", "--seed", "4")
         try:
             await drive_paced(bus, clock, 2.0, lambda t: (0.2, 0.0))
@@ -116,13 +128,13 @@ class TestSimulatorProcess:
         scan = per_robot["scan-robot1"].value
         assert len(scan.ranges) == 360 and scan.angle_min == 0.0
 
-    async def test_speed_max_and_speed_one_give_the_same_outcome(self, bus: Bus, proc_env: dict[str, str]) -> None:
+    async def test_speed_max_and_speed_one_give_the_same_outcome(self, bus: Bus, bus2: Bus, proc_env: dict[str, str]) -> None:
         """With lag 0 a deterministic paced driver ends at the same pose at either speed."""
         poses = []
         for speed in ("max", "1"):
             truth = bus.latest(keys.SIM_TRUTH, SimTruth)
             clock = Clock(bus, participant=f"test-driver-{speed}")
-            await settle()
+            await declared(bus2, [keys.SIM_TRUTH, keys.CLOCK], f"test-driver-{speed}")
             proc = start_simulator(proc_env, "--duration", "2", "--speed", speed, "--lag", "0", "--seed", "2")
             try:
                 await drive_paced(bus, clock, 2.0, lambda t: (0.2, 1.2 * math.sin(2.0 * t)))
@@ -139,11 +151,11 @@ class TestSimulatorProcess:
 
 
 class TestRenderMode:
-    async def test_render_camera_publishes_frames_and_detections(self, bus: Bus, proc_env: dict[str, str]) -> None:
+    async def test_render_camera_publishes_frames_and_detections(self, bus: Bus, bus2: Bus, proc_env: dict[str, str]) -> None:
         """--camera render --publish-frames sends 640 x 480 JPEG frames and ItemLists."""
         frames = bus.reliable(keys.camera("robot1"), CameraFrame)
         items = bus.latest(keys.items("robot1"), ItemList)
-        await settle()
+        await declared(bus2, [keys.camera("robot1"), keys.items("robot1")])
         proc = start_simulator(
             proc_env, "--camera", "render", "--publish-frames", "--camera-rate", "5", "--duration", "0.5", "--speed", "max"
         )
