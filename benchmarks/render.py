@@ -3,7 +3,8 @@ as of f191486 (`Before`: every item drawn in every window, windows pasted on a f
 detector run on all of it, poses read back from pybullet and copied to the item scene each
 frame) against the current `Arena.item_detections`, split into sync (item positions, the item
 scene), planning (sphere projection, windows), renderer calls (count, pixels), paste and
-detection (colour masks, edge checks, contours).
+detection (colour masks, edge checks, contours). After also leaves out the items whose blobs the
+detector drops anyway (at the camera plane or cut by the image border, hidden by nothing).
 
 Frames come from 3 robots in the real arena: wandering under a 10 Hz driver (as in
 `benchmarks.sim`: about a sixth of the frames see no item) and aimed at items from 0.15-3 m
@@ -221,7 +222,8 @@ def row(label: str, s: RenderStats) -> str:
     return (
         f"{label:>7} {ms * s.seconds:7.2f} {ms * s.sync:6.2f} {ms * s.planning:6.2f} {ms * s.rendering:7.2f} "
         f"{s.calls / s.frames:6.2f} {s.pixels / s.frames / 1e3:7.1f}k {ms * s.pasting:6.2f} {ms * s.detecting:7.2f}   "
-        f"{100 * s.skipped / s.frames:4.0f}% {100 * (s.full + s.fallback) / s.frames:4.1f}% {s.fallback:>3}"
+        f"{100 * s.skipped / s.frames:4.0f}% {100 * (s.full + s.fallback) / s.frames:4.1f}% {s.fallback:>3} "
+        f"{100 * s.around / s.frames:5.1f}%"
     )
 
 
@@ -230,10 +232,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--frames", type=int, default=600, help="frames per source and seed")
     parser.add_argument("--reference", action="store_true", help="also compare with the full-frame render")
     args = parser.parse_args(argv)
-    print("CPU ms per frame: total = sync + plan + render + paste + detect (+ bookkeeping); calls and pixels per frame")
+    print(
+        "CPU ms per frame: total = sync + plan + render + paste + detect (+ bookkeeping); calls and pixels per frame; "
+        "frames with no item in view, full frames, fallbacks, frames leaving out items at the camera or cut by the border"
+    )
     print(
         f"{'':>16} {'':>7} {'total':>7} {'sync':>6} {'plan':>6} {'render':>7} {'calls':>6} {'pixels':>8} {'paste':>6} "
-        f"{'detect':>7}   {'none':>5} {'full':>5} {'fb':>3}"
+        f"{'detect':>7}   {'none':>5} {'full':>5} {'fb':>3} {'skip':>6}"
     )
     failed = False
     for source, seed in (("wander", 1), ("wander", 2), ("aimed", 3)):

@@ -16,9 +16,20 @@ import numpy.typing as npt
 import pybullet as pb
 
 from bus_schema import world
-from simulator import broadphase, raycast
+from simulator import broadphase, detection, raycast
 from simulator.detection import Detection
-from simulator.render import FULL, Rect, Renderer, RenderStats, window_projection, windowed_detections, windowed_image
+from simulator.render import (
+    CUT_BEYOND,
+    FULL,
+    INRADIUS_SHARE,
+    NearCamera,
+    Rect,
+    Renderer,
+    RenderStats,
+    window_projection,
+    windowed_detections,
+    windowed_image,
+)
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -32,6 +43,8 @@ MAX_RAY_BATCH = 16000  # pybullet refuses batches above 16384 rays
 # [m] beyond the farthest item point of a window, occluders are still drawn: depth-buffer
 # precision, and pybullet's cylinder mesh against the true cylinder.
 OCCLUDER_SLACK = 0.02
+# A robot's own body lies wholly behind its camera (never drawn in its frames).
+OWN_BODY_BEHIND = world.CAMERA_POSITION[0] > world.BODY_OFFSET_X + world.BODY_SIZE[0] / 2
 
 
 def _quat(yaw: float) -> tuple[float, float, float, float]:
@@ -265,12 +278,18 @@ class Arena:
     def render(self, pose: tuple[float, float, float], rect: Rect = FULL) -> npt.NDArray[np.uint8]:
         """The robot camera's RGB image (480 x 640 x 3, row 0 at the top), or the `rect` part of
         it: the same pixels, rendered through an off-centre frustum over that rectangle."""
+        return self._render(pose, rect, segmentation=False)[0]
+
+    def _render(
+        self, pose: tuple[float, float, float], rect: Rect, segmentation: bool
+    ) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.int32] | None]:
+        """`render`, and with `segmentation` the body id each pixel shows (-1 for none)."""
         ex, ey, ez, yaw = self.camera_pose(pose)
         view = pb.computeViewMatrix(
             (ex, ey, ez), (ex + math.cos(yaw), ey + math.sin(yaw), ez), (0.0, 0.0, 1.0), physicsClientId=self.client
         )
         projection = self._projection if rect == FULL else window_projection(self._projection, rect)
-        _, _, rgba, _, _ = pb.getCameraImage(
+        _, _, rgba, _, seg = pb.getCameraImage(
             rect.width,
             rect.height,
             view,
@@ -281,11 +300,12 @@ class Arena:
             lightDiffuseCoeff=0.4,
             lightSpecularCoeff=0.0,
             renderer=pb.ER_TINY_RENDERER,
-            flags=pb.ER_NO_SEGMENTATION_MASK,
+            flags=0 if segmentation else pb.ER_NO_SEGMENTATION_MASK,
             physicsClientId=self.client,
         )
         image = np.asarray(rgba, dtype=np.uint8).reshape(rect.height, rect.width, 4)
-        return np.ascontiguousarray(image[:, :, :3])
+        bodies = np.asarray(seg, dtype=np.int32).reshape(rect.height, rect.width) if segmentation else None
+        return np.ascontiguousarray(image[:, :, :3]), bodies
 
     def _items_in_view(self) -> tuple[list[int], FloatArray]:
         """Ids and world centres (N x 3) [m] of the items placed above the floor."""
@@ -392,6 +412,47 @@ class Arena:
         stats.sync += stats.clock() - start
         return camera, centres, draw
 
+    def _near_camera(self, pose: tuple[float, float, float], camera: tuple[float, float, float, float]) -> NearCamera:
+        """How to window a frame around items at the camera plane of a robot at `pose`."""
+        scene = self._item_scene()
+        ids, centres = self._items_in_view()
+        eye = np.array(camera[:3])
+        radius = world.ITEM_DIAMETER / 2
+        own = {body for body, p in zip(scene.robot_ids, scene._poses, strict=True) if p == pose and OWN_BODY_BEHIND}
+
+        def farthest(items: Sequence[int]) -> float:
+            """Distance [m] from the camera beyond which nothing can hide a point of `items`."""
+            return float(np.linalg.norm(centres[list(items)] - eye, axis=1).max()) + radius + OCCLUDER_SLACK
+
+        def unhidden(i: int) -> bool:
+            """Nothing but sphere `i` itself (and the robot's own body) comes as close as its
+            farthest point: nothing can hide a part of it."""
+            reach = farthest([i])
+            others = [j for j in range(len(centres)) if j != i]
+            if others and float(np.linalg.norm(centres[others] - eye, axis=1).min()) - radius <= reach:
+                return False
+            return not scene._occluders_within(camera[:3], reach) - own
+
+        def skippable(near: Sequence[int], cut: Sequence[int]) -> set[int]:
+            # A near sphere's drawn part (the polyhedron, clipped by TinyRenderer at the near
+            # plane) is convex, so is its image; that reaches beyond the image border when the
+            # section of the ball it holds by the near plane is wide enough (the section's point
+            # farthest from the axis, at least its radius off it, lands past the border).
+            beyond = (world.CAMERA_WIDTH / 2 + CUT_BEYOND) * NEAR / world.FOCAL_LENGTH
+            fwd = detection.to_camera(camera, centres)[:, 0]
+            wide = [i for i in near if (INRADIUS_SHARE * radius) ** 2 - (NEAR - float(fwd[i])) ** 2 >= beyond**2]
+            return {i for i in (*wide, *cut) if unhidden(i)}
+
+        def draw(rect: Rect, items: Sequence[int], near: Sequence[int]) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.bool_]]:
+            shown = [*items, *near]
+            bodies = {scene.item_bodies[ids[i]] for i in shown}
+            scene._draw_only(bodies | scene._occluders_within(camera[:3], farthest(shown)))
+            pixels, seg = scene._render(pose, rect, segmentation=True)
+            assert seg is not None
+            return pixels, np.isin(seg, [scene.item_bodies[ids[i]] for i in near])
+
+        return NearCamera(skippable, draw)
+
     def render_items(self, pose: tuple[float, float, float], stats: RenderStats | None = None) -> npt.NDArray[np.uint8] | None:
         """An image on which `detection.detect_items` finds what it finds on `render(pose)`, for
         a fraction of the cost: None when no item can be in view; else the windows around the
@@ -407,4 +468,5 @@ class Arena:
         colour masks computed on the windows alone and traced in their bounding rectangle."""
         stats = stats if stats is not None else RenderStats()
         camera, centres, draw = self._windowed(pose, stats)
-        return windowed_detections(camera, centres, world.ITEM_DIAMETER / 2, draw, stats)
+        near = self._near_camera(pose, camera)
+        return windowed_detections(camera, centres, world.ITEM_DIAMETER / 2, draw, stats, near=near)

@@ -101,10 +101,11 @@ class Simulation:
         if stats.frames:
             log.info(
                 "windowed camera: %d frames, %.1f %% skipped (no item in view), %.1f %% windowed (%.2f windows each), "
-                "%.1f %% full, %d fallbacks; %.1f %% of the full frames' pixels rendered; %.2f ms CPU per frame",
+                "%.1f %% leaving out items at the camera or cut by the border, %.1f %% full, %d fallbacks; "
+                "%.1f %% of the full frames' pixels rendered; %.2f ms CPU per frame",
                 stats.frames, 100 * stats.skipped / stats.frames, 100 * stats.windowed / stats.frames,
-                stats.windows / max(1, stats.windowed + stats.fallback), 100 * stats.full / stats.frames, stats.fallback,
-                100 * stats.pixel_share, 1e3 * stats.seconds / stats.frames,
+                stats.windows / max(1, stats.windowed + stats.fallback + stats.around), 100 * stats.around / stats.frames,
+                100 * stats.full / stats.frames, stats.fallback, 100 * stats.pixel_share, 1e3 * stats.seconds / stats.frames,
             )  # fmt: skip
         self.arena.close()
 

@@ -40,6 +40,9 @@ NEAR_CLEARANCE = 0.02  # [m] a sphere this close to the camera plane is bounded 
 # TinyRenderer culls back faces, so from well inside a sphere none of it shows: a robot parked
 # over an item does not see that item.
 INSIDE_INVISIBLE = 0.8  # [sphere radii] camera to sphere centre
+# pybullet's polyhedron holds the ball of about 0.956 of the sphere's radius; less, to be safe.
+INRADIUS_SHARE = 0.9
+CUT_BEYOND = 2.0  # [px] how far beyond the image border a sphere's image must reach to count as cut
 CANVAS_GREY = 128  # outside the windows: the floor's grey, zero saturation, never an item
 
 Image = npt.NDArray[np.uint8]
@@ -108,20 +111,41 @@ def sphere_rects(
 def indexed_rects(
     camera: tuple[float, float, float, float], centres: npt.NDArray[np.float64], radius: float, margin: int = MARGIN
 ) -> list[tuple[int, Rect]] | None:
-    """(index into `centres`, window) per sphere (world centres N x 3, common radius [m]) that holds its image plus
-    `margin` [px], clipped to the image; spheres out of view or around the camera (see
-    INSIDE_INVISIBLE) get none. None when a sphere near the camera plane could be in view: only
-    the full frame bounds it then.
+    """`split_rects`' rectangles, or None when a sphere near the camera plane could be in view:
+    no finite window bounds that one."""
+    split = split_rects(camera, centres, radius, margin)
+    return None if split.near else split.rects
+
+
+@dataclass(frozen=True)
+class Split:
+    """The spheres of a frame by how they can be rendered (indices into the caller's centres)."""
+
+    rects: list[tuple[int, Rect]]  # (sphere, the window holding its image)
+    near: list[int]  # near the camera plane, maybe in view: no finite window holds the image
+    cut: list[int]  # of those with a window: the drawn sphere's image certainly crosses the image border
+
+
+def split_rects(
+    camera: tuple[float, float, float, float], centres: npt.NDArray[np.float64], radius: float, margin: int = MARGIN
+) -> Split:
+    """(index into `centres`, window) per sphere (world centres N x 3, common radius [m]) that
+    holds its image plus `margin` [px], clipped to the image; the spheres near the camera plane
+    that could be in view; and the windowed ones whose drawn polyhedron (holding the ball of
+    INRADIUS_SHARE * radius) has an image reaching more than CUT_BEYOND px beyond the image
+    border. Spheres out of view or around the camera (see INSIDE_INVISIBLE) are in none.
 
     The bounds are exact, not a projected disc's: image u depends only on left/forward, so its
     extremes over the sphere are those over its footprint disc in the horizontal plane (the
     tangent bearings from the camera); likewise v with up/forward."""
+    rects: list[tuple[int, Rect]] = []
+    near: list[int] = []
+    cut: list[int] = []
     if len(centres) == 0:
-        return []
+        return Split(rects, near, cut)
     pc = detection.to_camera(camera, centres)
     half_h, half_v = math.atan(W / 2 / F), math.atan(H / 2 / F)
     ch, sh, cv, sv = math.cos(half_h), math.sin(half_h), math.cos(half_v), math.sin(half_v)
-    rects: list[tuple[int, Rect]] = []
     for index, (fwd, left, up) in enumerate(pc.tolist()):
         if fwd * fwd + left * left + up * up < (INSIDE_INVISIBLE * radius) ** 2:
             continue
@@ -134,9 +158,9 @@ def indexed_rects(
                 or up * cv - fwd * sv > radius
                 or -up * cv - fwd * sv > radius
             )
-            if outside:
-                continue
-            return None  # at the camera and maybe in view: no finite window bounds it
+            if not outside:
+                near.append(index)
+            continue
         lo_l, hi_l = _tan_range(fwd, left, radius)
         lo_u, hi_u = _tan_range(fwd, up, radius)
         # Pixel-index coordinates as in detection.project_spheres (PIXEL_OFFSET included).
@@ -146,7 +170,13 @@ def indexed_rects(
         y0, y1 = max(0, math.floor(v0) - margin), min(H, math.ceil(v1) + 1 + margin)
         if x0 < x1 and y0 < y1:
             rects.append((index, Rect(x0, y0, x1, y1)))
-    return rects
+            lo_l, hi_l = _tan_range(fwd, left, INRADIUS_SHARE * radius)
+            lo_u, hi_u = _tan_range(fwd, up, INRADIUS_SHARE * radius)
+            u0, u1 = W / 2 - F * hi_l + detection.PIXEL_OFFSET[0], W / 2 - F * lo_l + detection.PIXEL_OFFSET[0]
+            v0, v1 = H / 2 - F * hi_u + detection.PIXEL_OFFSET[1], H / 2 - F * lo_u + detection.PIXEL_OFFSET[1]
+            if min(u0, v0) < -CUT_BEYOND or u1 > W - 1 + CUT_BEYOND or v1 > H - 1 + CUT_BEYOND:
+                cut.append(index)
+    return Split(rects, near, cut)
 
 
 def merge_rects(rects: Sequence[Rect], slack: int = MERGE_SLACK) -> list[Rect]:
@@ -182,13 +212,24 @@ class Window:
 def plan(camera: tuple[float, float, float, float], centres: npt.NDArray[np.float64], radius: float) -> list[Window] | None:
     """The windows to render for spheres at `centres`: [] when none can be in view, None when
     the full frame is needed (a sphere at the camera, or windows covering most of the image)."""
-    indexed = indexed_rects(camera, centres, radius)
-    if indexed is None:
+    return _plan(split_rects(camera, centres, radius))
+
+
+def _plan(split: Split) -> list[Window] | None:
+    if split.near:
         return None
+    indexed = split.rects
     rects = merge_rects([rect for _, rect in indexed])
     if sum(r.area for r in rects) > FULL_FRAME_SHARE * W * H:
         return None
     # Touching rectangles were merged, so each sphere's lies in exactly one window.
+    return [Window(w, tuple(i for i, r in indexed if r.touches(w))) for w in rects]
+
+
+def plan_without(split: Split, skip: set[int]) -> list[Window]:
+    """Windows for the spheres of `split` with a rectangle, except those in `skip`."""
+    indexed = [(i, r) for i, r in split.rects if i not in skip]
+    rects = merge_rects([rect for _, rect in indexed])
     return [Window(w, tuple(i for i, r in indexed if r.touches(w))) for w in rects]
 
 
@@ -226,6 +267,7 @@ class RenderStats:
     windowed: int = 0
     full: int = 0  # planned full frames (an item at the camera, windows covering most of it)
     fallback: int = 0  # a window edge cut an item-coloured blob: the full frame was rendered
+    around: int = 0  # windowed around items at the camera or cut by the border (blobs dropped anyway)
     windows: int = 0
     calls: int = 0  # renderer calls, windows and full frames
     pixels: int = 0
@@ -244,7 +286,7 @@ class RenderStats:
 
     @property
     def frames(self) -> int:
-        return self.skipped + self.windowed + self.full + self.fallback
+        return self.skipped + self.windowed + self.full + self.fallback + self.around
 
     @property
     def pixel_share(self) -> float:
@@ -254,6 +296,31 @@ class RenderStats:
 
 # (rect, the spheres to draw: indices into the centres, None for all) -> the rect's RGB pixels
 Renderer = Callable[[Rect, Sequence[int] | None], Image]
+
+
+@dataclass(frozen=True)
+class NearCamera:
+    """How to leave out the spheres whose blobs `detect_items` drops anyway (`render_frame`).
+
+    `skippable(near, cut)` names those of the spheres near the camera plane (`Split.near`) and
+    of the cut ones (`Split.cut`) whose drawn image is certainly one convex region reaching
+    beyond the image border and hidden by nothing: then every blob holding one of their pixels
+    touches the border. `render(rect, items, skipped)` draws a rectangle with spheres `items`
+    and `skipped` and says which of its pixels show a skipped sphere."""
+
+    skippable: Callable[[Sequence[int], Sequence[int]], set[int]]
+    render: Callable[[Rect, Sequence[int], Sequence[int]], tuple[Image, npt.NDArray[np.bool_]]]
+
+
+def drop_touching(mask: detection.Mask, marked: npt.NDArray[np.bool_]) -> detection.Mask:
+    """`mask` without its 8-connected blobs (findContours' connectivity) holding a `marked` pixel."""
+    hit = marked & (mask > 0)
+    if not hit.any():
+        return mask
+    _, labels = cv2.connectedComponents(mask, connectivity=8)
+    out = mask.copy()
+    out[np.isin(labels, np.unique(labels[hit]))] = 0
+    return out
 
 
 @dataclass(frozen=True)
@@ -281,6 +348,8 @@ class Frame:
             found = detection.detect_items(self.full)
             stats.detecting += stats.clock() - start
             return found
+        if not self.windows:
+            return []
         start = stats.clock()
         box = self.windows[0][0]
         for rect, _, _ in self.windows[1:]:
@@ -296,22 +365,63 @@ class Frame:
         return found
 
 
+def _render_around(windows: list[Window], near: list[int], how: NearCamera, stats: RenderStats) -> Frame | None:
+    """The windows of a frame but for the skipped spheres `near`, each drawn with those too, and
+    without the blobs holding their pixels (those touch the image border: `how.skippable`);
+    None when a window's edge check fails."""
+    done: list[tuple[Rect, Image, tuple[detection.Mask, ...]]] = []
+    for window in windows:
+        start = stats.clock()
+        pixels, marked = how.render(window.rect, window.items, near)
+        checked = stats.clock()
+        masks = tuple(drop_touching(m, marked) for m in detection.colour_masks(pixels))
+        clear = edge_clear(masks, window.rect)
+        stats.rendering += checked - start
+        stats.detecting += stats.clock() - checked
+        stats.calls += 1
+        stats.pixels += window.rect.area
+        stats.windows += 1
+        if not clear:
+            stats.fallback += 1
+            return None
+        done.append((window.rect, pixels, masks))
+    stats.around += 1
+    return Frame(tuple(done))
+
+
 def render_frame(
     camera: tuple[float, float, float, float],
     centres: npt.NDArray[np.float64],
     radius: float,
     render: Renderer,
     stats: RenderStats | None = None,
+    *,
+    near: NearCamera | None = None,
 ) -> Frame | None:
     """What `detect_items` needs for spheres at `centres` (`radius` [m]): None when no sphere can
     be in view (the detector would find nothing), else the windows around them, each drawn with
     its own spheres only, or the full frame with all of them where windows do not pay or a
-    window's edge check failed."""
+    window's edge check failed. With `near`, the spheres `near.skippable` names are not
+    rendered but where they overlap the others' windows (at the camera plane, or cut by the
+    image border); the masks then leave out the blobs touching them, so `Frame.image` is not
+    what the detector saw)."""
     stats = stats if stats is not None else RenderStats()
     start = stats.clock()
-    windows = plan(camera, centres, radius)
+    split = split_rects(camera, centres, radius)
+    windows = _plan(split)
+    around: tuple[list[Window], list[int]] | None = None
+    if near is not None and windows != []:
+        skip = near.skippable(split.near, split.cut) if split.near or split.cut else set()
+        if skip and set(split.near) <= skip:
+            around = plan_without(split, skip), sorted(skip)
     stats.planning += stats.clock() - start
-    if windows is not None and not windows:
+    fell_back = False
+    if around is not None and near is not None:
+        frame = _render_around(*around, near, stats)
+        if frame is not None:
+            return frame
+        fell_back = True  # a window edge cut a blob: the full frame
+    elif windows is not None and not windows:
         stats.skipped += 1
         return None
     if windows is not None:
@@ -335,7 +445,7 @@ def render_frame(
             stats.windows += len(windows)
             stats.windowed += 1
             return Frame(tuple(done))
-    else:
+    elif not fell_back:
         stats.full += 1
     start = stats.clock()
     full = render(FULL, None)
@@ -364,7 +474,9 @@ def windowed_detections(
     radius: float,
     render: Renderer,
     stats: RenderStats | None = None,
+    *,
+    near: NearCamera | None = None,
 ) -> list[detection.Detection]:
-    """`detect_items` on `windowed_image`, from the windows' colour masks alone."""
-    frame = render_frame(camera, centres, radius, render, stats)
+    """`detect_items` on the full frame, from the windows' colour masks alone."""
+    frame = render_frame(camera, centres, radius, render, stats, near=near)
     return [] if frame is None else frame.detections(stats)

@@ -191,6 +191,22 @@ class TestMaskParts:
             assert detection.detect_in_masks([np.ascontiguousarray(m) for m in part], (x0, y0)) == detect_items(image), n
 
 
+class TestSkippedSpheres:
+    def test_blobs_holding_a_marked_pixel_are_dropped_and_others_kept(self) -> None:
+        """drop_touching removes the 8-connected blobs with a marked pixel (a diagonal step
+        connects), whole, and leaves the other blobs as they are."""
+        mask = np.zeros((40, 60), dtype=np.uint8)
+        cv2.circle(mask, (10, 10), 6, 255, -1)
+        cv2.circle(mask, (40, 20), 8, 255, -1)
+        mask[30, 10] = mask[31, 11] = 255  # two pixels touching diagonally
+        marked = np.zeros(mask.shape, dtype=bool)
+        marked[10, 10] = marked[31, 11] = True
+        out = render.drop_touching(mask, marked)
+        assert not out[:20, :20].any() and not out[30, 10] and not out[31, 11]
+        assert (out[10:30, 30:50] == mask[10:30, 30:50]).all() and out[20, 40] == 255
+        assert render.drop_touching(mask, np.zeros(mask.shape, dtype=bool)) is mask
+
+
 class TestSceneColours:
     def test_no_scene_colour_passes_a_threshold(self) -> None:
         """Floor grey, white obstacles and sky, cyan, yellow and magenta pass no colour mask at
@@ -277,6 +293,20 @@ def scene_round(sim: Simulation, rng: random.Random) -> None:
             sim.teleport("robot2", (bx, by, rng.uniform(-math.pi, math.pi)))
 
 
+def close_up_pose(
+    rng: random.Random, items: list[tuple[float, float]], taken: list[tuple[float, float, float]]
+) -> tuple[float, float, float]:
+    """A robot pose whose camera is 0.05-0.45 m from an item and looks roughly towards it."""
+    for _ in range(30):
+        ix, iy = rng.choice(items)
+        dist, bearing = rng.uniform(0.05, 0.45), rng.uniform(-math.pi, math.pi)
+        cx, cy = ix - dist * math.cos(bearing), iy - dist * math.sin(bearing)
+        x, y = cx - world.CAMERA_POSITION[0] * math.cos(bearing), cy - world.CAMERA_POSITION[0] * math.sin(bearing)
+        if world.distance_to_static(x, y) > 0.25 and all(math.hypot(x - a, y - b) > 0.45 for a, b, _ in taken):
+            return (x, y, bearing + rng.uniform(-0.7, 0.7))
+    return free_pose(rng, taken)
+
+
 def situations(sim: Simulation, robot_id: str) -> set[str]:
     """What kinds of case this frame holds, from the analytic discs and ray tests."""
     cam = sim.arena.camera_pose(sim.robot(robot_id).pose)
@@ -310,7 +340,7 @@ class TestAgreementWithTheFullFrame:
         occluded by obstacles and robots, touching each other, at the camera, out of view),
         detect_items on the windowed image reports exactly what it reports on the full frame:
         same x, y, diameter and colour, in the same order."""
-        frames, reports, kinds, disagreements = 0, 0, Counter[str](), []
+        frames, reports, kinds, disagreements, around = 0, 0, Counter[str](), [], 0
         for seed in SEEDS:
             sim = Simulation(SimConfig(robots=3, seed=seed, camera="render"))
             rng = random.Random(1000 + seed)
@@ -327,12 +357,40 @@ class TestAgreementWithTheFullFrame:
                             disagreements.append((seed, n, rid, full, windowed))
                 stats = sim.render_stats
                 assert stats.fallback == 0, stats
+                around += stats.around
             finally:
                 sim.close()
-        print(f"\n{frames} frames, {reports} items reported: {dict(kinds)}; disagreements: {disagreements}")
+        print(f"\n{frames} frames, {reports} items reported: {dict(kinds)}; {around} leaving items out")
+        print(f"disagreements: {disagreements}")
         assert reports > frames
+        assert around >= 10  # frames leaving out items at the camera or cut by the border
         assert min(kinds.values()) >= 5 and len(kinds) == 6, kinds
-        assert len(disagreements) <= frames // 100, disagreements
+        assert not disagreements, disagreements
+
+    def test_close_up_frames_leaving_items_out_equal_full_frame_detections(self) -> None:
+        """Robots close to an item (at the camera plane, filling or crossing the image border),
+        often with others around: the windowed camera, leaving out the items whose blobs touch
+        the border, reports exactly what the full frame gives."""
+        sim = Simulation(SimConfig(robots=3, seed=5, camera="render"))
+        rng = random.Random(77)
+        disagreements, frames = [], 0
+        try:
+            free = [i for i in sim.rules.items if i.held_by is None]
+            for n in range(40):
+                taken: list[tuple[float, float, float]] = []
+                for rid in sim.robot_ids:
+                    taken.append(close_up_pose(rng, [(i.x, i.y) for i in free], taken))
+                    sim.teleport(rid, taken[-1])
+                for rid in sim.robot_ids:
+                    full = detect_items(sim.render(rid))
+                    frames += 1
+                    if sim.detect_windowed(rid) != full:
+                        disagreements.append((n, rid, full))
+            stats = sim.render_stats
+        finally:
+            sim.close()
+        assert not disagreements, disagreements
+        assert stats.around >= frames // 4 and stats.fallback == 0, stats
 
 
 class CaptureBus:
