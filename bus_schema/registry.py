@@ -20,7 +20,7 @@ from enum import StrEnum
 import zenoh
 from pydantic import BaseModel
 
-from bus_schema import keys
+from bus_schema import keys, world
 from bus_schema import messages as m
 
 
@@ -61,6 +61,9 @@ class Entry:
     reply: type[BaseModel] | None = None  # a queryable's answer; errors are `ServiceError`
     tick_output: bool = False  # published by a paced control loop at its ticks (see `keys.tick_output`)
     callers: Callers = Callers.SERVICES  # who may query a queryable
+    # Nominal samples per sim second on each key (per robot for a `{robot}` key); None: on events,
+    # or at the stamps a paced loop chooses. `auro bench profile` shows it beside the measured rate.
+    rate: float | None = None
 
     @property
     def per_robot(self) -> bool:
@@ -81,6 +84,7 @@ class Entry:
 
 
 _SIM = ("simulator",)
+_ITEM_RULE_RATE = 1.0 / world.ITEM_RULE_PERIOD  # item_holders and item_log go out at every rule check
 _ALL = ("all",)
 _PARAMS = ("controller", "nav_planner", "pose", "random_goal", "world_model")  # the processes with a params section
 
@@ -93,11 +97,11 @@ ENTRIES: tuple[Entry, ...] = (
     Entry(keys.ESTOP, Kind.TOPIC, m.EStop, "emergency stop engaged / released", ("auro estop",),
           ("simulator", "nav_planner"), Delivery.MUST_ARRIVE),
     Entry(keys.ITEM_HOLDERS, Kind.TOPIC, m.ItemHolders, "per robot: holding, colour, value", _SIM,
-          ("controller", "world_model"), Delivery.MUST_ARRIVE),
+          ("controller", "world_model"), Delivery.MUST_ARRIVE, rate=_ITEM_RULE_RATE),
     Entry(keys.ITEM_LOG, Kind.TOPIC, m.ItemLog, "cumulative delivered counts and values per colour", _SIM,
-          ("logger", "recorder", "auro up"), Delivery.KEPT),
+          ("logger", "recorder", "auro up"), Delivery.KEPT, rate=_ITEM_RULE_RATE),
     Entry(keys.SIM_TRUTH, Kind.TOPIC, m.SimTruth, "ground truth: robot poses, items, holders (never read by robot logic)",
-          _SIM, ("recorder", "controller (oracle)", "auro chaos")),
+          _SIM, ("recorder", "controller (oracle)", "auro chaos"), rate=world.TRUTH_RATE),
     Entry(keys.SIM_ESTOP, Kind.TOPIC, m.EStopState, "the e-stop state the simulator applied, latched for late joiners",
           _SIM, ("auro estop", "nav_planner"), Delivery.KEPT),
     Entry(keys.SIM_MISSION, Kind.TOPIC, m.MissionInfo,
@@ -111,15 +115,19 @@ ENTRIES: tuple[Entry, ...] = (
           ("random_goal",), ("controller",), reply=m.RandomGoalReply, callers=Callers.ANYONE),
     # --- per robot -------------------------------------------------------------------------
     Entry("{robot}/cmd_vel", Kind.TOPIC, m.Twist, "linear x [m/s], angular z [rad/s]; the simulator clamps",
-          ("nav_planner",), _SIM),
-    Entry("{robot}/odom", Kind.TOPIC, m.Odometry, "odom-frame pose and twist", _SIM, ("pose", "nav_planner")),
-    Entry("{robot}/scan", Kind.TOPIC, m.LaserScan, "laser scan", _SIM, ("nav_planner", "pose", "recorder")),
-    Entry("{robot}/items", Kind.TOPIC, m.ItemList, "camera detections", _SIM, ("controller", "world_model", "recorder")),
-    Entry("{robot}/camera", Kind.TOPIC, m.CameraFrame, "rendered camera image (render mode)", _SIM, ("recorder",)),
+          ("nav_planner",), _SIM, rate=world.NAV_CONTROL_RATE),
+    Entry("{robot}/odom", Kind.TOPIC, m.Odometry, "odom-frame pose and twist", _SIM, ("pose", "nav_planner"),
+          rate=world.ODOM_RATE),
+    Entry("{robot}/scan", Kind.TOPIC, m.LaserScan, "laser scan", _SIM, ("nav_planner", "pose", "recorder"),
+          rate=world.LIDAR_RATE),
+    Entry("{robot}/items", Kind.TOPIC, m.ItemList, "camera detections", _SIM, ("controller", "world_model", "recorder"),
+          rate=world.CAMERA_RATE),
+    Entry("{robot}/camera", Kind.TOPIC, m.CameraFrame, "rendered camera image (render mode)", _SIM, ("recorder",),
+          rate=world.CAMERA_RATE),
     Entry("{robot}/pose", Kind.TOPIC, m.RobotPose, "map-frame pose (the report's robot_position), at the odometry rate",
-          ("pose",), ("controller", "nav_planner")),
+          ("pose",), ("controller", "nav_planner"), rate=world.ODOM_RATE),
     Entry("{robot}/pose_10hz", Kind.TOPIC, m.RobotPose, "the poses of `{robot}/pose` stamped at multiples of 0.1 s",
-          ("pose",), ("controller", "world_model", "recorder")),
+          ("pose",), ("controller", "world_model", "recorder"), rate=1.0 / keys.POSE_10HZ_PERIOD),
     Entry("{robot}/state", Kind.TOPIC, m.FsmState, "FSM state and transitions", ("controller",), ("recorder",),
           Delivery.MUST_ARRIVE),
     Entry("{robot}/nav/goal", Kind.QUERYABLE, m.NavGoal, "NavigateToPose goal, with optional soft keep-out discs",
@@ -245,7 +253,10 @@ def instances(entry: Entry, robots: Sequence[str]) -> list[str]:
 
 def markdown_table() -> str:
     """The README's bus table, one row per entry."""
-    lines = ["| key (under `auro/`) | message | delivery | from -> to | content |", "| --- | --- | --- | --- | --- |"]
+    lines = [
+        "| key (under `auro/`) | message | delivery | per sim s | from -> to | content |",
+        "| --- | --- | --- | ---: | --- | --- |",
+    ]
     for e in ENTRIES:
         if e.kind is Kind.QUERYABLE:
             assert e.message is not None and e.reply is not None
@@ -256,8 +267,10 @@ def markdown_table() -> str:
         else:
             assert e.message is not None
             message, delivery = f"`{e.message.__name__}`", e.delivery.value
+        rate = "-" if e.rate is None else f"{e.rate:g}"
         lines.append(
-            f"| `{e.key}` | {message} | {delivery} | {', '.join(e.publishers)} -> {', '.join(e.readers)} | {e.description} |"
+            f"| `{e.key}` | {message} | {delivery} | {rate} | {', '.join(e.publishers)} -> {', '.join(e.readers)} "
+            f"| {e.description} |"
         )
     return "\n".join(lines)
 

@@ -68,6 +68,13 @@ LIDAR_SAMPLES = 360
 LIDAR_RANGE = (0.12, 3.5)  # [m]
 LIDAR_RATE = 5.0  # [Hz]
 
+# Nominal rates [samples per sim second] of the simulator's streams and the nav controller, as
+# DESIGN.md gives them; the bus registry quotes them (`registry.Entry.rate`).
+ODOM_RATE = 50.0  # [Hz] odometry, and the pose service's poses
+TRUTH_RATE = 10.0  # [Hz] sim/truth
+CAMERA_RATE = 10.0  # [Hz] detections (and frames in render mode) unless `--camera-rate` says otherwise
+NAV_CONTROL_RATE = 20.0  # [Hz] the nav planner's control loop (Nav2's controller_frequency): cmd_vel
+
 MAX_ROBOTS = 3
 # The controller strategy a mission runs unless told: `auro up`, every bench command, chaos, fuzz,
 # the controller and the world model default to it.

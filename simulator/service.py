@@ -58,9 +58,9 @@ from simulator.referee import Referee, TruthLog, write_json_atomic
 PROCESS = "simulator"
 log = logging.getLogger("auro.simulator")
 
-ODOM_RATE = 50.0  # [Hz]
+ODOM_RATE = world.ODOM_RATE  # [Hz]
 ODOM_LIMIT = 9.99  # [m] odom-frame coordinates are clipped to what the message accepts
-TRUTH_RATE = 10.0  # [Hz]
+TRUTH_RATE = world.TRUTH_RATE  # [Hz]
 MISSION_PERIOD = 1.0  # [sim s]
 WAIT_POLL = 0.02  # [wall s] re-check period while the pace gate holds the clock
 STARTUP_SYNC_TIMEOUT = 5.0  # [wall s] to learn which paced participants are already up
@@ -98,7 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--duration", type=float, default=300.0, help="mission length [sim s]")
     parser.add_argument("--speed", default="1", help="target real-time factor X > 0, or 'max'")
     parser.add_argument("--camera", choices=("fast", "render"), default="fast", help="analytic or rendered detections")
-    parser.add_argument("--camera-rate", type=float, default=10.0, help="detections per sim second [Hz]")
+    parser.add_argument("--camera-rate", type=float, default=world.CAMERA_RATE, help="detections per sim second [Hz]")
     parser.add_argument("--odom-noise", type=float, default=0.0, help="odometry drift; 0 = exact encoders")
     parser.add_argument("--no-obstacles", action="store_true", help="remove the four obstacles")
     parser.add_argument("--lag", type=float, default=0.05, help="how far sim time may run past a paced participant [s]")

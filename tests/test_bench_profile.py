@@ -215,6 +215,8 @@ class TestTables:
         assert "| simulator | 1 | 6.00 | 300.0 | 4.00 | 400.0 | 80.0 |" in md
         assert "| controller x2 | 5.00 | 250.0 | 1.50 | 150.0 | 30.0 |" in md
         assert "| auro/{robot}/odom | 1,000 | 150.0 | 50.0 | 7.50 | 150 |" in md
+        assert "| auro/robot1/odom | 500 | 75.0 | 50.0 | 50 | 7.50 | 150 |" in md  # with the registry's nominal
+        assert "| auro/clock | 1,000 | 26.0 | 100.0 | - | 2.60 | 26 |" in md and "nominal/sim s is the bus registry's" in md
         assert "| total |  | 12.00 | 600.0 | 6.00 | 600.0 | 120.0 |" in md
         assert "one more subscriber" in md and "the kernel's total for the tree 12.50 s" in md
 
@@ -285,3 +287,29 @@ class TestRealProfile:
         queries = profile["queries"]  # item-assessment round trips timed while the clock advanced
         assert queries["n"] > 0 and queries["lost"] == 0 and 0 < queries["p50"] <= queries["p99"] <= queries["max"]
         assert "query round trips" in md
+
+
+@pytest.mark.slow
+def test_a_real_mission_runs_at_the_registrys_nominal_rates(tmp_path: Path) -> None:
+    """`auro bench profile` on a real 1-robot mission: every key the registry gives a nominal rate
+    for is measured at that rate (an independent check of both the registry and the probe), and
+    the per-key table shows the nominal beside it."""
+    out = tmp_path / "profile"
+    done = subprocess.run(
+        [sys.executable, "-m", "deploy.cli", "bench", "profile", "--robots", "1", "--duration", "12", "--out", str(out)],
+        capture_output=True, text=True, timeout=240, check=False, cwd=ROOT,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    profile = json.loads((out / "profile.json").read_text())
+    rows = {r["name"]: r for r in profile["traffic"]["keys"]}
+    checked = []
+    for name, row in rows.items():
+        nominal = row.get("nominal_per_sim_s")
+        if nominal is None or name.endswith("/camera"):  # no frames in the fast camera mode
+            continue
+        assert row["samples_per_sim_s"] == pytest.approx(nominal, rel=0.1), name
+        checked.append(name.removeprefix("auro/"))
+    expected = {"robot1/odom", "robot1/pose", "robot1/scan", "robot1/items", "robot1/pose_10hz", "robot1/cmd_vel",
+                "sim/truth", "item_holders", "item_log"}  # fmt: skip
+    assert expected <= set(checked)
+    assert "nominal/sim s" in (out / "profile.md").read_text()

@@ -30,7 +30,7 @@ from typing import Any
 
 import zenoh
 
-from bus_schema import keys
+from bus_schema import keys, registry
 from bus_schema.codec import DecodeError, decode
 from bus_schema.messages import Clock
 from bus_schema.world import DEFAULT_STRATEGY, MAX_ROBOTS
@@ -62,6 +62,8 @@ NOTES = (
     "payloads (no zenoh framing); queries (services, nav goals) and liveliness are not counted. The probe "
     "is one more subscriber: the router forwards it one more copy of every sample, and its CPU (with the "
     "polling's) is not in the tables but given below them.",
+    "nominal/sim s is the bus registry's rate for the key (`bus_schema.registry`, `-`: on events or at the "
+    "stamps a paced loop chooses); a measured rate far from it points at a stalled or flooding publisher.",
 )
 
 
@@ -193,6 +195,13 @@ def by_pattern(counts: Mapping[str, tuple[int, int]]) -> dict[str, tuple[int, in
     return out
 
 
+def nominal_rate(key: str, namespace: str) -> float | None:
+    """The registry's nominal samples per sim second on absolute `key` (None: on events, or not
+    a registry key)."""
+    entry = registry.lookup(keys.relative(key, namespace))
+    return entry.rate if entry is not None else None
+
+
 # --- the measured figures -------------------------------------------------------------------
 
 
@@ -294,7 +303,7 @@ def figures(
         }  # fmt: skip
 
     key_rows = [
-        traffic_row(key, n, b, rate_counts.get(key, (0, 0)))
+        traffic_row(key, n, b, rate_counts.get(key, (0, 0)), nominal_per_sim_s=nominal_rate(key, namespace))
         for key, (n, b) in sorted(m.counts.items(), key=lambda kv: (-kv[1][0], kv[0]))
     ]
     rate_patterns = by_pattern(rate_counts)
@@ -389,12 +398,17 @@ def cpu_table(title: str, rows: Sequence[Mapping[str, Any]], total: Mapping[str,
     return Table(title, headers, tuple(body))
 
 
-def traffic_table(title: str, rows: Sequence[Mapping[str, Any]], total: Mapping[str, Any] | None, *, first: str) -> Table:
-    headers = (first, "samples", "kB", "samples/sim s", "kB/sim s", "B/sample")
+def traffic_table(
+    title: str, rows: Sequence[Mapping[str, Any]], total: Mapping[str, Any] | None, *, first: str, nominal: bool = False
+) -> Table:
+    """`nominal`: a column with the registry's nominal samples per sim second of each key."""
+    headers = (first, "samples", "kB", "samples/sim s", *(("nominal/sim s",) if nominal else ()), "kB/sim s", "B/sample")
 
     def cells(r: Mapping[str, Any]) -> tuple[str, ...]:
+        rate = r.get("nominal_per_sim_s")
         return (
             r["name"], f"{r['samples']:,}", _f(r["bytes"] / 1e3, 1), _f(r["samples_per_sim_s"], 1),
+            *((("-" if rate is None else f"{rate:g}"),) if nominal else ()),
             _f(r["bytes_per_sim_s"] / 1e3, 2), _f(r["bytes_per_sample"], 0),
         )  # fmt: skip
 
@@ -415,7 +429,7 @@ def tables(profile: Mapping[str, Any]) -> list[Table]:
         cpu_table(f"CPU per process: {window}", cpu["processes"], cpu["total"], pids=True),
         cpu_table("CPU per kind", cpu["kinds"], cpu["total"], pids=False),
         traffic_table(f"Bus traffic per key pattern: {rate}", traffic["patterns"], traffic["total"], first="pattern"),
-        traffic_table("Bus traffic per key", traffic["keys"], None, first="key"),
+        traffic_table("Bus traffic per key", traffic["keys"], None, first="key", nominal=True),
     ]
 
 

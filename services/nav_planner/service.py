@@ -50,7 +50,7 @@ from services.nav_planner import params as nav_params
 
 log = logging.getLogger("auro.nav_planner")
 
-CONTROL_PERIOD = 0.05  # [sim s], Nav2's 20 Hz controller
+CONTROL_PERIOD = 1.0 / world.NAV_CONTROL_RATE  # [sim s], Nav2's 20 Hz controller
 REQUEST_WAIT = 0.5  # [wall s] a stamped request waits at most this long for this loop to tick up to its stamp
 SCAN_MAX_AGE = 1.0  # no scan for this long (5 Hz lidar: 5 missed) and the robot is blind: stop [sim s]
 POSE_MAX_AGE = 5.0  # a map pose older than this no longer fixes map -> odom (odometry bridges the gap) [sim s]
