@@ -15,7 +15,7 @@ from collections.abc import AsyncIterator, Iterator
 from dataclasses import dataclass, field
 
 import pytest
-from conftest import ROOT, free_port, settle, stop_group
+from conftest import ROOT, WAIT, free_port, stop_group, wait_queryable
 
 from bus_schema import keys
 from bus_schema.bus import Bus
@@ -200,11 +200,13 @@ class TestEcho:
         assert code == 0, err
         assert b"Traceback" not in err and b"BrokenPipe" not in err
 
-    async def test_kept_key_gets_the_latched_sample(self, bus: Bus, proc_env: dict[str, str], router_port: int) -> None:
+    async def test_kept_key_gets_the_latched_sample(
+        self, bus: Bus, bus2: Bus, proc_env: dict[str, str], router_port: int
+    ) -> None:
         """A key published with a cache (sim/estop) is echoed to a late reader."""
         state = EStopState(stamp=3.0, engaged=True, source="test", command_id="abc", since=2.0)
         bus.publish_kept(keys.SIM_ESTOP, state, history=1)
-        await settle()
+        await bus2.reliable(keys.SIM_ESTOP, EStopState, history=1).recv(WAIT)  # the cache answers another session
         run = await auro(proc_env, "echo", "sim/estop", "--once", "--timeout", "30", "--port", str(router_port))
         assert run.code == 0, run.err
         assert EStopState.model_validate_json(run.out) == state
@@ -253,7 +255,7 @@ class TestCall:
         """A valid request to the real random_goal service prints its RandomGoalReply; topics shows it served."""
         watch = bus.alive(keys.ALL_ALIVE)
         await watch.wait_for(lambda tokens: keys.alive("random_goal") in tokens, timeout=30)
-        await settle()
+        await wait_queryable(bus, keys.SVC_RANDOM_GOAL)
         request = RandomGoalRequest(robot_id="robot1", x=-3.5, y=0.0).model_dump_json()
         run = await auro(proc_env, "call", "svc/random_goal", request, "--timeout", "10", "--port", str(router_port))
         assert run.code == 0, run.err
@@ -264,7 +266,9 @@ class TestCall:
         assert row(topics.out, "svc/random_goal")[-1] == "random_goal"
         assert "none alive (item_assessment)" in " ".join(row(topics.out, "svc/item_assessment"))
 
-    async def test_invalid_request_is_refused_before_sending(self, bus: Bus, proc_env: dict[str, str], router_port: int) -> None:
+    async def test_invalid_request_is_refused_before_sending(
+        self, bus: Bus, bus2: Bus, proc_env: dict[str, str], router_port: int
+    ) -> None:
         """A request failing validation exits 2 naming the field and never reaches the queryable; a valid one does."""
         received: list[ItemAssessmentRequest] = []
 
@@ -273,7 +277,7 @@ class TestCall:
             return ItemAssessmentReply(found=False)
 
         bus.serve(keys.SVC_ITEM_ASSESSMENT, ItemAssessmentRequest, handle)
-        await settle()
+        await wait_queryable(bus2, keys.SVC_ITEM_ASSESSMENT)  # the router has it: the CLI, joining later, is told
         bad = json.dumps({"items": [{"x": 1, "y": 2, "diameter": 3, "colour": "PURPLE", "value": 5}]})
         run = await auro(proc_env, "call", "svc/item_assessment", bad, "--port", str(router_port))
         assert run.code == 2
@@ -287,14 +291,14 @@ class TestCall:
         assert ItemAssessmentReply.model_validate_json(good.out) == ItemAssessmentReply(found=False)
         assert received == [ItemAssessmentRequest(items=[])]
 
-    async def test_error_reply_and_timeout_exit_1(self, bus: Bus, proc_env: dict[str, str], router_port: int) -> None:
+    async def test_error_reply_and_timeout_exit_1(self, bus: Bus, bus2: Bus, proc_env: dict[str, str], router_port: int) -> None:
         """An error reply is printed with its code, and no reply is a timeout; both exit 1."""
 
         def fail(request: RandomGoalRequest) -> RandomGoalReply:
             raise RuntimeError("no goal today")
 
         bus.serve(keys.SVC_RANDOM_GOAL, RandomGoalRequest, fail)
-        await settle()
+        await wait_queryable(bus2, keys.SVC_RANDOM_GOAL)
         run = await auro(proc_env, "call", "svc/random_goal", '{"x": 0, "y": 0}', "--timeout", "10", "--port", str(router_port))
         assert run.code == 1
         assert "error reply HANDLER_FAILED: RuntimeError: no goal today" in run.err
