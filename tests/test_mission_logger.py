@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import ROOT, settle, stop_group
+from conftest import ROOT, stop_group, wait_matching
 
 from bus_schema import keys
 from bus_schema.bus import Bus
@@ -181,7 +181,7 @@ class TestLoggerProcess:
             proc = start_logger(tmp_path, proc_env)
             try:
                 await alive.wait_for(lambda t: keys.alive("logger") in t, timeout=15)
-                await settle()
+                await wait_matching(bus, keys.ITEM_LOG)
                 base = 1.0 + 0.3 * round_  # one item-log tick (0.1 s) after the last round's last row
                 bus.publish(keys.ITEM_LOG, item_log(round(base, 1), red=round_ + 1, green=round_))
                 bus.put_raw(keys.ITEM_LOG, b'{"stamp": "garbage"}')
@@ -209,7 +209,7 @@ class TestLoggerProcess:
         try:
             alive = bus.alive(keys.alive("logger"))
             await alive.wait_for(lambda t: keys.alive("logger") in t, timeout=15)
-            await settle()
+            await wait_matching(bus, keys.ITEM_LOG)
             for msg in real[:12] + forged:
                 bus.publish(keys.ITEM_LOG, msg)
             await wait_rows(tmp_path / "log.csv", 11)
@@ -232,7 +232,7 @@ class TestLoggerProcess:
         try:
             alive = bus.alive(keys.alive("logger"))
             await alive.wait_for(lambda t: keys.alive("logger") in t, timeout=15)
-            await settle()
+            await wait_matching(bus, keys.ITEM_LOG)
             for msg in (item_log(299.8), item_log(299.9, blue=1), item_log(300.0, blue=1), item_log(300.0, blue=1)):
                 bus.publish(keys.ITEM_LOG, msg)
             await wait_rows(tmp_path / "log.csv", 3)
