@@ -17,7 +17,7 @@ import time
 from collections.abc import AsyncIterator, Awaitable, Callable
 
 import pytest
-from conftest import ROOT, free_port, settle, stop_group, wait_port
+from conftest import ROOT, free_port, stop_group, wait_matching, wait_port
 
 from bus_schema import keys
 from bus_schema.bus import Bus
@@ -90,7 +90,7 @@ class TestRouterRestart:
             b.declare_token(keys.alive("b"))
             watch = a.alive(keys.ALL_ALIVE)
             await watch.wait_for(lambda t: keys.alive("b") in t, 10)
-            await settle()
+            await wait_matching(a, keys.ESTOP)
             a.publish(keys.ESTOP, EStop(engaged=True, source="before"))  # declares a's publisher
             assert (await sub.recv(5)).msg.source == "before"
 
@@ -110,7 +110,7 @@ class TestRouterRestart:
         settings = ZenohSettings(connect=(f"tcp/127.0.0.1:{router.port}",), namespace="faults")
         async with Bus.open(settings) as pub, Bus.open(settings) as sub_bus:
             sub = sub_bus.reliable(keys.ITEM_LOG, ItemLog, maxsize=10_000, history=10_000)
-            await settle()
+            await wait_matching(pub, keys.ITEM_LOG)
             stamps = [round(0.1 * i, 1) for i in range(120)]
             for stamp in stamps[:40]:
                 pub.publish_kept(keys.ITEM_LOG, item_log(stamp), history=1000)
