@@ -24,7 +24,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from conftest import ROOT, free_port, settle, stop_group, wait_port
+from conftest import ROOT, free_port, quiet_period, stop_group, wait_port, wait_queryable
 
 from bus_schema import keys
 from bus_schema import params as bp
@@ -190,8 +190,7 @@ async def assert_dropped(sender: Bus, control: str, forbidden: str, witness: Wit
     await deliver(sender, control, witness)
     bad = token()
     sender.put_raw(forbidden, bad)
-    await deliver(sender, control, witness)
-    await settle()
+    await deliver(sender, control, witness)  # per-link order: `bad`, let through, would be in already
     assert not witness.saw(forbidden, bad)
     assert all(payload != bad for _, payload in witness.seen)
 
@@ -276,10 +275,11 @@ class TestAuthentication:
             session.declare_subscriber(deployment.key("robot1/**"), lambda s: got.append(str(s.key_expr)))
             async with buses(deployment, "simulator", "viewer") as (sim, viewer):
                 witness = Witness(viewer)
-                await settle()
+                await deliver(sim, keys.odom("robot1"), witness)  # the witness's subscription is in place
                 session.put(deployment.key(keys.ESTOP), token())
                 await deliver(sim, keys.odom("robot1"), witness)  # the genuine viewer gets the world
-                await settle()
+                # Another session's put and its own subscription: no order to lean on, so a fixed wait.
+                await quiet_period()
                 assert got == []
                 assert not any(rel == keys.ESTOP for rel, _ in witness.seen)
         finally:
@@ -335,12 +335,13 @@ class TestAccessControl:
         ):
             planner.serve(keys.nav_goal("robot1"), NavGoal, lambda g: NavGoalResponse(goal_id=g.goal_id, accepted=True))
             viewer.serve(keys.SVC_ITEM_ASSESSMENT, ItemAssessmentRequest, lambda _r: ItemAssessmentReply(found=False))
-            await settle()
+            await wait_queryable(controller, keys.nav_goal("robot1"))
             answer = await controller.query(keys.nav_goal("robot1"), goal, NavGoalResponse, timeout=ARRIVAL)
             assert answer.accepted
             for asker in (viewer, sim):
                 with pytest.raises(QueryTimeout):
                     await asker.query(keys.nav_goal("robot1"), goal, NavGoalResponse, timeout=1.0)
+            # The viewer's queryable, were it let through, has had the two refused queries' time to spread.
             with pytest.raises(QueryTimeout):
                 await controller.query(keys.SVC_ITEM_ASSESSMENT, ItemAssessmentRequest(items=[]), ItemAssessmentReply, 1.0)
 
@@ -350,8 +351,8 @@ class TestAccessControl:
             alive = sim.alive(keys.ALL_ALIVE)
             planner2.declare_token(keys.alive("nav_planner-robot1"))
             planner2.declare_token(keys.alive("nav_planner-robot2"))
+            # Declared after robot1's on the same link: robot1's token, let through, would be in already.
             await alive.wait_for(lambda tokens: keys.alive("nav_planner-robot2") in tokens, ARRIVAL)
-            await settle()
             assert keys.alive("nav_planner-robot1") not in alive.tokens
 
 
@@ -385,7 +386,8 @@ class TestParameters:
             controller2,
         ):
             _, applied = planner_params(planner2, "nav_planner-robot2")
-            await settle()
+            await wait_queryable(controller1, bp.get_key("nav_planner-robot2"))
+            await wait_queryable(controller2, bp.set_key("nav_planner-robot2"))
             get, get_key = ParamGet(name=PLANNER_PARAM), bp.get_key("nav_planner-robot2")
             before = value(await controller1.query(get_key, get, ParamReply, timeout=ARRIVAL), PLANNER_PARAM)
             change = ParamSet(name=PLANNER_PARAM, value=0.1)
@@ -403,7 +405,7 @@ class TestParameters:
         """robot1's controller changes nav_planner-robot1's live parameter through robot1's router."""
         async with buses(deployment, "nav_planner-robot1", "controller-robot1") as (planner1, controller1):
             _, applied = planner_params(planner1, "nav_planner-robot1")
-            await settle()
+            await wait_queryable(controller1, bp.set_key("nav_planner-robot1"))
             change = ParamSet(name=PLANNER_PARAM, value=0.15)
             reply = await controller1.query(bp.set_key("nav_planner-robot1"), change, ParamReply, timeout=ARRIVAL)
             assert reply.accepted and reply.process == "nav_planner-robot1" and value(reply, PLANNER_PARAM) == 0.15
@@ -413,7 +415,8 @@ class TestParameters:
         """The simulator and the viewer get nav_planner-robot1's params; their sets are dropped."""
         async with buses(deployment, "nav_planner-robot1", "simulator", "viewer") as (planner1, sim, viewer):
             _, applied = planner_params(planner1, "nav_planner-robot1")
-            await settle()
+            for asker in (sim, viewer):
+                await wait_queryable(asker, bp.get_key("nav_planner-robot1"))
             for asker in (sim, viewer):
                 got = await asker.query(bp.get_key("nav_planner-robot1"), ParamGet(name=PLANNER_PARAM), ParamReply, ARRIVAL)
                 assert got.process == "nav_planner-robot1"
@@ -427,7 +430,8 @@ class TestParameters:
         async with buses(deployment, "random_goal", "controller-robot1", "logger") as (goals, controller1, logger):
             server = bp.ParamServer(goal_params.SECTION, goal_params.Section())
             server.serve(goals, "random_goal")
-            await settle()
+            await wait_queryable(controller1, bp.get_key("random_goal"))
+            await wait_queryable(logger, bp.set_key("random_goal"))
             get, change = ParamGet(name=GOAL_PARAM), ParamSet(name=GOAL_PARAM, value=7)
             before = value(await controller1.query(bp.get_key("random_goal"), get, ParamReply, timeout=ARRIVAL), GOAL_PARAM)
             assert before != 7
@@ -446,7 +450,7 @@ class TestParameters:
             planner2,
         ):
             _, stolen = planner_params(controller1, "nav_planner-robot2")
-            await settle()
+            await quiet_period()  # the stolen queryables, let through, would spread by now: no event marks a refusal
             with pytest.raises(QueryTimeout):
                 await controller2.query(bp.get_key("nav_planner-robot2"), ParamGet(), ParamReply, timeout=REFUSED)
             change = ParamSet(name=PLANNER_PARAM, value=0.12)
@@ -454,7 +458,7 @@ class TestParameters:
                 await controller2.query(bp.set_key("nav_planner-robot2"), change, ParamReply, timeout=REFUSED)
             assert stolen == []
             _, applied = planner_params(planner2, "nav_planner-robot2")
-            await settle()
+            await wait_queryable(controller2, bp.set_key("nav_planner-robot2"))
             reply = await controller2.query(bp.set_key("nav_planner-robot2"), change, ParamReply, timeout=ARRIVAL)
             assert reply.accepted and applied == [0.12] and stolen == []
 
@@ -471,7 +475,8 @@ class TestParameters:
             overheard: list[str] = []
             controller1.session.declare_queryable(controller1.key("*/param/set"), lambda q: overheard.append(str(q.key_expr)))
             controller1.session.declare_queryable(controller1.key("**"), lambda q: overheard.append(str(q.key_expr)))
-            await settle()
+            await wait_queryable(controller1, bp.get_key("nav_planner-robot2"))  # robot2's planner is reachable
+            await wait_queryable(controller2, bp.set_key("nav_planner-robot2"))
             change = ParamSet(name=PLANNER_PARAM, value=0.09)
             with pytest.raises(QueryTimeout):
                 await controller1.query("*/param/set", change, ParamReply, timeout=REFUSED)
@@ -503,7 +508,6 @@ class TestSecureMission:
             commands = sim.reliable(keys.cmd_vel("robot1"), Twist)
             odom_pose = pose.latest(keys.odom("robot1"), Odometry)
             odom_planner = planner.latest(keys.odom("robot1"), Odometry)
-            await settle()
             async with asyncio.timeout(ARRIVAL):
                 while len(commands) == 0:
                     planner.publish(keys.cmd_vel("robot1"), Twist(stamp=0.5, linear_x=0.2, angular_z=0.1))
@@ -525,7 +529,8 @@ class TestSecureMission:
         ):
             assessor.serve(keys.SVC_ITEM_ASSESSMENT, ItemAssessmentRequest, lambda _r: ItemAssessmentReply(found=False))
             planner.serve(keys.nav_goal("robot1"), NavGoal, lambda g: NavGoalResponse(goal_id=g.goal_id, accepted=True))
-            await settle()
+            for rel in (keys.SVC_ITEM_ASSESSMENT, keys.nav_goal("robot1")):
+                await wait_queryable(controller, rel)
             request = ItemAssessmentRequest(items=[])
             reply = await controller.query(keys.SVC_ITEM_ASSESSMENT, request, ItemAssessmentReply, timeout=ARRIVAL)
             assert reply.found is False
