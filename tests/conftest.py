@@ -204,8 +204,3 @@ async def quiet_period(seconds: float = 0.3) -> None:
     """A fixed wait for tests asserting that something does NOT arrive: no event marks an
     absence, so they give a sample that was wrongly let through this long to show up."""
     await asyncio.sleep(seconds)
-
-
-async def settle() -> None:
-    """Deprecated fixed wait, kept only until every test waits on an event instead."""
-    await asyncio.sleep(0.2)
