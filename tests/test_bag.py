@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import ROOT, stop_group
+from conftest import ROOT, stop_group, wait_matching
 from mcap.reader import make_reader
 
 from bus_schema import keys
@@ -142,7 +142,8 @@ class TestBagger:
         proc = _start_bagger(tmp_path, proc_env)
         try:
             await alive.wait_for(bool, 20)
-            await asyncio.sleep(0.2)  # the bagger's subscription reaches the router with its token
+            for rel in (keys.CLOCK, keys.odom("robot1")):  # the bagger's `**` subscription matches them
+                await wait_matching(bus, rel)
             bus.put_raw(keys.CLOCK, _clock(1.0))
             bus.put_raw(keys.odom("robot1"), _odom(0.98))
             bus.put_raw(keys.odom("robot1"), b"\xff garbage")
@@ -152,7 +153,7 @@ class TestBagger:
             await alive.wait_for(lambda t: not t, 20)
             proc = _start_bagger(tmp_path, proc_env)
             await alive.wait_for(bool, 20)
-            await asyncio.sleep(0.2)
+            await wait_matching(bus, keys.CLOCK)  # the killed bagger's subscription went with its token
             bus.put_raw(keys.CLOCK, _clock(2.0))
             await _bagged(tmp_path / "bus.mcap", 4)
         finally:

@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import ROOT, stop_group
+from conftest import ROOT, stop_group, wait_matching
 
 from bus_schema import keys
 from bus_schema.bus import Bus
@@ -67,7 +67,7 @@ class TestLoggerKilled:
         tick = 0
         try:
             await alive.wait_for(lambda t: keys.alive("logger") in t, 60)
-            await asyncio.sleep(0.5)
+            await wait_matching(bus, keys.ITEM_LOG)
             for tick in range(60):  # like the simulator: every 0.1 s of sim time
                 put(tick)
                 await asyncio.sleep(0.01)
