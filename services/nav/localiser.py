@@ -38,6 +38,8 @@ class LikelihoodField:
         gy, gx = np.gradient(self.field, res)
         self.gx: F64 = np.asarray(gx, dtype=np.float64)
         self.gy: F64 = np.asarray(gy, dtype=np.float64)
+        # The three stacked, so that one gather per corner serves all of them.
+        self._stacked: F64 = np.ascontiguousarray(np.stack([self.field, self.gx, self.gy]))
         self.origin = grid.origin
         self.resolution = res
         self.height, self.width = int(occupied.shape[0]), int(occupied.shape[1])
@@ -51,11 +53,14 @@ class LikelihoodField:
         c0, r0 = np.clip(c0, 0, self.width - 2), np.clip(r0, 0, self.height - 2)
         tx, ty = fx - c0, fy - r0
         w00, w01, w10, w11 = (1 - tx) * (1 - ty), tx * (1 - ty), (1 - tx) * ty, tx * ty
-
-        def interp(g: F64) -> F64:
-            return np.asarray(g[r0, c0] * w00 + g[r0, c0 + 1] * w01 + g[r0 + 1, c0] * w10 + g[r0 + 1, c0 + 1] * w11)
-
-        return interp(self.field), interp(self.gx), interp(self.gy), on
+        # The same products and sums per value as interpolating each field alone, and each result
+        # a contiguous row (the callers' dot products and means then add up in the same order).
+        g = self._stacked.reshape(3, -1)
+        i00 = r0 * self.width + c0
+        i10 = i00 + self.width
+        v = (np.take(g, i00, axis=1) * w00 + np.take(g, i00 + 1, axis=1) * w01 + np.take(g, i10, axis=1) * w10
+             + np.take(g, i10 + 1, axis=1) * w11)  # fmt: skip
+        return v[0], v[1], v[2], on
 
 
 @dataclass(frozen=True)
