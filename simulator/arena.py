@@ -22,10 +22,11 @@ from simulator.render import (
     CUT_BEYOND,
     FULL,
     INRADIUS_SHARE,
-    NearCamera,
     Rect,
     Renderer,
     RenderStats,
+    SceneHints,
+    Split,
     window_projection,
     windowed_detections,
     windowed_image,
@@ -412,8 +413,8 @@ class Arena:
         stats.sync += stats.clock() - start
         return camera, centres, draw
 
-    def _near_camera(self, pose: tuple[float, float, float], camera: tuple[float, float, float, float]) -> NearCamera:
-        """How to window a frame around items at the camera plane of a robot at `pose`."""
+    def _near_camera(self, pose: tuple[float, float, float], camera: tuple[float, float, float, float]) -> SceneHints:
+        """What the item scene knows for `render_frame` about the frame of a robot at `pose`."""
         scene = self._item_scene()
         ids, centres = self._items_in_view()
         eye = np.array(camera[:3])
@@ -424,24 +425,29 @@ class Arena:
             """Distance [m] from the camera beyond which nothing can hide a point of `items`."""
             return float(np.linalg.norm(centres[list(items)] - eye, axis=1).max()) + radius + OCCLUDER_SLACK
 
-        def unhidden(i: int) -> bool:
-            """Nothing but sphere `i` itself (and the robot's own body) comes as close as its
-            farthest point: nothing can hide a part of it."""
+        def unhidden(i: int, split: Split) -> bool:
+            """Nothing but sphere `i` itself (and the robot's own body) can hide a part of it:
+            no obstacle or robot comes as close as its farthest point, and no other item that
+            does has an image overlapping its own (or is at the camera plane)."""
             reach = farthest([i])
-            others = [j for j in range(len(centres)) if j != i]
-            if others and float(np.linalg.norm(centres[others] - eye, axis=1).min()) - radius <= reach:
-                return False
+            rects = dict(split.rects)
+            mine = rects.get(i)
+            closest = np.linalg.norm(centres - eye, axis=1) - radius
+            for j in np.flatnonzero(closest <= reach).tolist():
+                theirs = rects.get(j)
+                if j != i and (j in split.near or mine is None or (theirs is not None and theirs.touches(mine))):
+                    return False
             return not scene._occluders_within(camera[:3], reach) - own
 
-        def skippable(near: Sequence[int], cut: Sequence[int]) -> set[int]:
+        def skippable(split: Split) -> set[int]:
             # A near sphere's drawn part (the polyhedron, clipped by TinyRenderer at the near
             # plane) is convex, so is its image; that reaches beyond the image border when the
             # section of the ball it holds by the near plane is wide enough (the section's point
             # farthest from the axis, at least its radius off it, lands past the border).
             beyond = (world.CAMERA_WIDTH / 2 + CUT_BEYOND) * NEAR / world.FOCAL_LENGTH
             fwd = detection.to_camera(camera, centres)[:, 0]
-            wide = [i for i in near if (INRADIUS_SHARE * radius) ** 2 - (NEAR - float(fwd[i])) ** 2 >= beyond**2]
-            return {i for i in (*wide, *cut) if unhidden(i)}
+            wide = [i for i in split.near if (INRADIUS_SHARE * radius) ** 2 - (NEAR - float(fwd[i])) ** 2 >= beyond**2]
+            return {i for i in (*wide, *split.cut) if unhidden(i, split)}
 
         def draw(rect: Rect, items: Sequence[int], near: Sequence[int]) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.bool_]]:
             shown = [*items, *near]
@@ -451,7 +457,11 @@ class Arena:
             assert seg is not None
             return pixels, np.isin(seg, [scene.item_bodies[ids[i]] for i in near])
 
-        return NearCamera(skippable, draw)
+        def colour(i: int) -> tuple[int, int, int]:
+            r, g, b = (round(255 * c) for c in ITEM_RGB[self._item_colour[ids[i]]])
+            return (r, g, b)
+
+        return SceneHints(skippable, draw, unhidden, colour)
 
     def render_items(self, pose: tuple[float, float, float], stats: RenderStats | None = None) -> npt.NDArray[np.uint8] | None:
         """An image on which `detection.detect_items` finds what it finds on `render(pose)`, for

@@ -43,6 +43,8 @@ INSIDE_INVISIBLE = 0.8  # [sphere radii] camera to sphere centre
 # pybullet's polyhedron holds the ball of about 0.956 of the sphere's radius; less, to be safe.
 INRADIUS_SHARE = 0.9
 CUT_BEYOND = 2.0  # [px] how far beyond the image border a sphere's image must reach to count as cut
+MIN_FILL = 4000  # [px²] an inner rectangle left unrendered must pay for the three more render calls
+INNER_MARGIN = 2  # [px] an inner rectangle's clearance from the drawn sphere's edge
 CANVAS_GREY = 128  # outside the windows: the floor's grey, zero saturation, never an item
 
 Image = npt.NDArray[np.uint8]
@@ -271,6 +273,7 @@ class RenderStats:
     windows: int = 0
     calls: int = 0  # renderer calls, windows and full frames
     pixels: int = 0
+    filled: int = 0  # pixels surely showing an unhidden item, filled with its colour instead
     seconds: float = 0.0  # CPU time of the calling thread, rendering and detecting [s]
     # CPU time by phase, only when `timed` (reading the thread's clock costs about 20 us here):
     timed: bool = False
@@ -299,17 +302,116 @@ Renderer = Callable[[Rect, Sequence[int] | None], Image]
 
 
 @dataclass(frozen=True)
-class NearCamera:
-    """How to leave out the spheres whose blobs `detect_items` drops anyway (`render_frame`).
+class SceneHints:
+    """What the scene tells `render_frame` so it can render less for the same detections.
 
-    `skippable(near, cut)` names those of the spheres near the camera plane (`Split.near`) and
-    of the cut ones (`Split.cut`) whose drawn image is certainly one convex region reaching
+    `skippable(split)` names those of the spheres near the camera plane (`Split.near`) and of
+    the cut ones (`Split.cut`) whose drawn image is certainly one convex region reaching
     beyond the image border and hidden by nothing: then every blob holding one of their pixels
     touches the border. `render(rect, items, skipped)` draws a rectangle with spheres `items`
-    and `skipped` and says which of its pixels show a skipped sphere."""
+    and `skipped` and says which of its pixels show a skipped sphere. `unhidden(i, split)`:
+    nothing can hide a part of sphere i; `colour(i)`: its RGB, which passes its colour's thresholds."""
 
-    skippable: Callable[[Sequence[int], Sequence[int]], set[int]]
+    skippable: Callable[[Split], set[int]]
     render: Callable[[Rect, Sequence[int], Sequence[int]], tuple[Image, npt.NDArray[np.bool_]]]
+    unhidden: Callable[[int, Split], bool]
+    colour: Callable[[int], tuple[int, int, int]]
+
+
+def inner_rect(camera: tuple[float, float, float, float], centre: npt.NDArray[np.float64], radius: float) -> Rect | None:
+    """Pixels surely showing the drawn sphere at `centre` (world [m]) where nothing hides it: a
+    rectangle inside the image of the ball its polyhedron holds (INRADIUS_SHARE * `radius`),
+    less INNER_MARGIN px on each side; None when smaller than MIN_FILL. That image is the image
+    of a cone, a convex region, so a rectangle whose corners lie in it does too."""
+    fwd, left, up = (float(v) for v in detection.to_camera(camera, centre[None, :])[0])
+    dist, ball = math.sqrt(fwd * fwd + left * left + up * up), INRADIUS_SHARE * radius
+    if fwd <= ball + NEAR_CLEARANCE:
+        return None
+    cos_cone = math.sqrt(dist * dist - ball * ball) / dist
+    uc, vc = W / 2 - F * left / fwd, H / 2 - F * up / fwd
+
+    def in_cone(u: float, v: float) -> bool:
+        a, b = W / 2 - u, H / 2 - v  # the pixel's ray is (F, a, b) in (forward, left, up)
+        return (F * fwd + a * left + b * up) >= cos_cone * dist * math.sqrt(F * F + a * a + b * b)
+
+    half = 0.7 * F * ball / math.sqrt(dist * dist - ball * ball)
+    for _ in range(10):
+        if all(in_cone(uc + su * half, vc + sv * half) for su in (-1, 1) for sv in (-1, 1)):
+            break
+        half *= 0.85
+    else:
+        return None
+    ox, oy = detection.PIXEL_OFFSET
+    x0, x1 = max(1, math.ceil(uc - half + ox) + INNER_MARGIN), min(W - 1, math.floor(uc + half + ox) - INNER_MARGIN + 1)
+    y0, y1 = max(1, math.ceil(vc - half + oy) + INNER_MARGIN), min(H - 1, math.floor(vc + half + oy) - INNER_MARGIN + 1)
+    if x1 <= x0 or y1 <= y0 or (x1 - x0) * (y1 - y0) < MIN_FILL:
+        return None
+    return Rect(x0, y0, x1, y1)
+
+
+def _fill(
+    camera: tuple[float, float, float, float],
+    centres: npt.NDArray[np.float64],
+    radius: float,
+    window: Window,
+    *,
+    hints: SceneHints | None,
+    split: Split,
+) -> tuple[Rect, tuple[int, int, int]] | None:
+    """The inner rectangle of the window's biggest unhidden sphere, worth not rendering, and
+    that sphere's colour; None if there is none."""
+    if hints is None:
+        return None
+    best: tuple[int, Rect] | None = None
+    for i in window.items:
+        q = inner_rect(camera, centres[i], radius)
+        if q is not None and (best is None or q.area > best[1].area):
+            best = (i, q)
+    if best is None or not hints.unhidden(best[0], split):
+        return None
+    w, q = window.rect, best[1]
+    q = Rect(max(q.x0, w.x0 + 1), max(q.y0, w.y0 + 1), min(q.x1, w.x1 - 1), min(q.y1, w.y1 - 1))
+    if q.x1 <= q.x0 or q.y1 <= q.y0 or q.area < MIN_FILL:
+        return None
+    return q, hints.colour(best[0])
+
+
+def _assemble(
+    rect: Rect,
+    fill: tuple[Rect, tuple[int, int, int]] | None,
+    part: Callable[[Rect], tuple[Image, npt.NDArray[np.bool_] | None]],
+    stats: RenderStats,
+) -> tuple[Image, npt.NDArray[np.bool_] | None]:
+    """The pixels of `rect` (and which are marked) from `part`, rendered around `fill`'s inner
+    rectangle (as up to four bands) and filled there with its colour when given."""
+    if fill is None:
+        stats.calls += 1
+        stats.pixels += rect.area
+        return part(rect)
+    q, colour = fill
+    bands = [
+        Rect(rect.x0, rect.y0, rect.x1, q.y0),
+        Rect(rect.x0, q.y1, rect.x1, rect.y1),
+        Rect(rect.x0, q.y0, q.x0, q.y1),
+        Rect(q.x1, q.y0, rect.x1, q.y1),
+    ]
+    pixels = np.empty((rect.height, rect.width, 3), dtype=np.uint8)
+    marked: npt.NDArray[np.bool_] | None = None
+    for band in bands:
+        if band.area == 0:
+            continue
+        got, mark = part(band)
+        rows, cols = slice(band.y0 - rect.y0, band.y1 - rect.y0), slice(band.x0 - rect.x0, band.x1 - rect.x0)
+        pixels[rows, cols] = got
+        if mark is not None:
+            if marked is None:
+                marked = np.zeros((rect.height, rect.width), dtype=bool)
+            marked[rows, cols] = mark
+        stats.calls += 1
+        stats.pixels += band.area
+    pixels[q.y0 - rect.y0 : q.y1 - rect.y0, q.x0 - rect.x0 : q.x1 - rect.x0] = colour
+    stats.filled += q.area
+    return pixels, marked
 
 
 def drop_touching(mask: detection.Mask, marked: npt.NDArray[np.bool_]) -> detection.Mask:
@@ -365,21 +467,36 @@ class Frame:
         return found
 
 
-def _render_around(windows: list[Window], near: list[int], how: NearCamera, stats: RenderStats) -> Frame | None:
-    """The windows of a frame but for the skipped spheres `near`, each drawn with those too, and
-    without the blobs holding their pixels (those touch the image border: `how.skippable`);
-    None when a window's edge check fails."""
+def _render_around(
+    camera: tuple[float, float, float, float],
+    centres: npt.NDArray[np.float64],
+    radius: float,
+    *,
+    planned: tuple[list[Window], list[int]],
+    split: Split,
+    how: SceneHints,
+    stats: RenderStats,
+) -> Frame | None:
+    """The windows of a frame but for the skipped spheres `planned[1]`, each drawn with those
+    too, and without the blobs holding their pixels (those touch the image border:
+    `how.skippable`); None when a window's edge check fails."""
+    windows, near = planned
     done: list[tuple[Rect, Image, tuple[detection.Mask, ...]]] = []
     for window in windows:
+        fill = _fill(camera, centres, radius, window, hints=how, split=split)
         start = stats.clock()
-        pixels, marked = how.render(window.rect, window.items, near)
+        items = window.items
+
+        def part(rect: Rect, items: tuple[int, ...] = items) -> tuple[Image, npt.NDArray[np.bool_] | None]:
+            return how.render(rect, items, near)
+
+        pixels, marked = _assemble(window.rect, fill, part, stats)
+        assert marked is not None
         checked = stats.clock()
         masks = tuple(drop_touching(m, marked) for m in detection.colour_masks(pixels))
         clear = edge_clear(masks, window.rect)
         stats.rendering += checked - start
         stats.detecting += stats.clock() - checked
-        stats.calls += 1
-        stats.pixels += window.rect.area
         stats.windows += 1
         if not clear:
             stats.fallback += 1
@@ -396,7 +513,7 @@ def render_frame(
     render: Renderer,
     stats: RenderStats | None = None,
     *,
-    near: NearCamera | None = None,
+    near: SceneHints | None = None,
 ) -> Frame | None:
     """What `detect_items` needs for spheres at `centres` (`radius` [m]): None when no sphere can
     be in view (the detector would find nothing), else the windows around them, each drawn with
@@ -404,20 +521,21 @@ def render_frame(
     window's edge check failed. With `near`, the spheres `near.skippable` names are not
     rendered but where they overlap the others' windows (at the camera plane, or cut by the
     image border); the masks then leave out the blobs touching them, so `Frame.image` is not
-    what the detector saw)."""
+    what the detector saw). With `near` too, the inside of a big sphere nothing can hide is
+    filled with its colour, not rendered (`inner_rect`)."""
     stats = stats if stats is not None else RenderStats()
     start = stats.clock()
     split = split_rects(camera, centres, radius)
     windows = _plan(split)
     around: tuple[list[Window], list[int]] | None = None
     if near is not None and windows != []:
-        skip = near.skippable(split.near, split.cut) if split.near or split.cut else set()
+        skip = near.skippable(split) if split.near or split.cut else set()
         if skip and set(split.near) <= skip:
             around = plan_without(split, skip), sorted(skip)
     stats.planning += stats.clock() - start
     fell_back = False
     if around is not None and near is not None:
-        frame = _render_around(*around, near, stats)
+        frame = _render_around(camera, centres, radius, planned=around, split=split, how=near, stats=stats)
         if frame is not None:
             return frame
         fell_back = True  # a window edge cut a blob: the full frame
@@ -427,15 +545,19 @@ def render_frame(
     if windows is not None:
         done: list[tuple[Rect, Image, tuple[detection.Mask, ...]]] = []
         for n, window in enumerate(windows):
+            fill = _fill(camera, centres, radius, window, hints=near, split=split)
             start = stats.clock()
-            pixels = render(window.rect, window.items)
+            items = window.items
+
+            def part(rect: Rect, items: tuple[int, ...] = items) -> tuple[Image, npt.NDArray[np.bool_] | None]:
+                return render(rect, items), None
+
+            pixels, _ = _assemble(window.rect, fill, part, stats)
             checked = stats.clock()
             masks = detection.colour_masks(pixels)
             clear = edge_clear(masks, window.rect)
             stats.rendering += checked - start
             stats.detecting += stats.clock() - checked
-            stats.calls += 1
-            stats.pixels += window.rect.area
             if not clear:
                 stats.windows += n + 1
                 stats.fallback += 1
@@ -475,7 +597,7 @@ def windowed_detections(
     render: Renderer,
     stats: RenderStats | None = None,
     *,
-    near: NearCamera | None = None,
+    near: SceneHints | None = None,
 ) -> list[detection.Detection]:
     """`detect_items` on the full frame, from the windows' colour masks alone."""
     frame = render_frame(camera, centres, radius, render, stats, near=near)

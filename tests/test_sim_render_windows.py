@@ -98,6 +98,30 @@ class TestWindows:
             checked += 1
         assert checked > 30
 
+    def test_an_inner_rectangle_shows_its_unhidden_sphere_only(self, sim: Simulation) -> None:
+        """Every pixel of a big, unhidden sphere's inner rectangle shows that sphere's colour in
+        the full frame, so filling it instead of rendering it changes no mask."""
+        rng = random.Random(29)
+        centres = sim.arena.item_centres()
+        colours = [item.colour for item in sim.rules.items if item.held_by is None]
+        checked = 0
+        for _ in range(60):
+            pose = close_up_pose(rng, [(float(x), float(y)) for x, y, _ in centres], [])
+            sim.teleport("robot1", pose)
+            cam = sim.arena.camera_pose(pose)
+            hints = sim.arena._near_camera(pose, cam)
+            split = render.split_rects(cam, centres, RADIUS)
+            image = None
+            for i, _ in split.rects:
+                q = render.inner_rect(cam, centres[i], RADIUS)
+                if q is None or not hints.unhidden(i, split):
+                    continue
+                image = sim.arena.render(pose) if image is None else image
+                hsv = cv2.cvtColor(image[q.y0 : q.y1, q.x0 : q.x1], cv2.COLOR_RGB2HSV)
+                assert (detection.colour_mask(hsv, colours[i]) > 0).all(), (pose, i, q)
+                checked += 1
+        assert checked >= 10
+
     def test_each_sphere_in_view_is_drawn_in_the_one_window_holding_its_image(self, sim: Simulation) -> None:
         """A window lists exactly the spheres whose image rectangle lies in it, and every
         sphere with a rectangle is listed once: the spheres left out have no pixel there."""
@@ -390,7 +414,7 @@ class TestAgreementWithTheFullFrame:
         finally:
             sim.close()
         assert not disagreements, disagreements
-        assert stats.around >= frames // 4 and stats.fallback == 0, stats
+        assert stats.around >= frames // 4 and stats.fallback == 0 and stats.filled > 0, stats
 
 
 class CaptureBus:
