@@ -16,7 +16,7 @@ import subprocess
 import sys
 import time
 import uuid
-from collections.abc import AsyncIterator, Callable, Iterator
+from collections.abc import AsyncIterator, Iterator
 from pathlib import Path
 
 import pytest
@@ -128,15 +128,6 @@ async def bus2(zsettings: ZenohSettings) -> AsyncIterator[Bus]:
 # wait is bounded and fails the test saying what never happened.
 
 WAIT = 10.0  # [s] wall time a test waits for a declaration to reach the other side
-
-
-async def wait_until(predicate: Callable[[], bool], timeout: float = WAIT, what: str = "the condition") -> None:
-    """Poll `predicate` on the loop until it holds; fails the test after `timeout` [s]."""
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() >= deadline:
-            raise AssertionError(f"{what}: still not so after {timeout:g} s")
-        await asyncio.sleep(0.01)
 
 
 async def _matched(entity: zenoh.Publisher | zenoh.Querier, what: str, timeout: float) -> None:

@@ -13,7 +13,7 @@ from collections.abc import AsyncIterator, Iterator
 from pathlib import Path
 
 import pytest
-from conftest import ROOT, stop_group, wait_queryable
+from conftest import ROOT, stop_group, wait_alive, wait_queryable
 
 from bus_schema import keys
 from bus_schema.bus import Bus, QueryError, QueryTimeout
@@ -82,11 +82,6 @@ def start_peer(
     return proc
 
 
-async def wait_alive(bus: Bus, name: str, timeout: float = 20.0) -> None:
-    watch = bus.alive(keys.ALL_ALIVE)
-    await watch.wait_for(lambda tokens: keys.alive(name) in tokens, timeout)
-
-
 class TestPubSub:
     async def test_messages_cross_processes_in_order(
         self, bus: Bus, proc_env: dict[str, str], peers: list[subprocess.Popen[bytes]], tmp_path: Path
@@ -132,7 +127,7 @@ async def server(
     bus: Bus, proc_env: dict[str, str], peers: list[subprocess.Popen[bytes]], tmp_path: Path
 ) -> AsyncIterator[None]:
     start_peer(peers, proc_env, tmp_path / "server.log", "serve", "--name", "server")
-    await wait_alive(bus, "server")
+    await wait_alive(bus, "server", timeout=20)
     await wait_queryable(bus, "svc/swap")
     yield
 
@@ -197,7 +192,7 @@ class TestLiveliness:
     ) -> None:
         """A watcher declared after the process started still sees its token (history)."""
         start_peer(peers, proc_env, tmp_path / "idle.log", "idle", "--name", "idle-h")
-        await wait_alive(bus, "idle-h")
+        await wait_alive(bus, "idle-h", timeout=20)
         async with Bus.open(zsettings) as late:
             await late.alive(keys.ALL_ALIVE).wait_for(lambda t: keys.alive("idle-h") in t, 10)
 

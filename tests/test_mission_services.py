@@ -10,7 +10,7 @@ from collections.abc import Iterator
 
 import pytest
 import zenoh
-from conftest import ROOT, stop_group, wait_queryable
+from conftest import ROOT, stop_group, wait_alive, wait_queryable
 
 from bus_schema import keys, world
 from bus_schema.bus import Bus, QueryError
@@ -40,17 +40,12 @@ def services(proc_env: dict[str, str]) -> Iterator[list[subprocess.Popen[bytes]]
         stop_group(proc)
 
 
-async def wait_alive(bus: Bus, *processes: str) -> None:
-    watch = bus.alive(keys.ALL_ALIVE)
-    await watch.wait_for(lambda tokens: all(keys.alive(p) in tokens for p in processes), timeout=20)
-    for rel in (keys.SVC_ITEM_ASSESSMENT, keys.SVC_RANDOM_GOAL):  # what they serve
-        await wait_queryable(bus, rel)
-
-
 class TestServiceProcesses:
     async def test_answer_and_refuse(self, bus: Bus, services: list[subprocess.Popen[bytes]]) -> None:
         """Both services answer valid requests, refuse invalid ones with an error reply, and exit 0 on SIGTERM."""
-        await wait_alive(bus, "item_assessment", "random_goal")
+        await wait_alive(bus, "item_assessment", "random_goal", timeout=20)
+        for rel in (keys.SVC_ITEM_ASSESSMENT, keys.SVC_RANDOM_GOAL):  # what they serve
+            await wait_queryable(bus, rel)
 
         items = [
             Item(x=10, y=0, diameter=20, colour=Colour.BLUE, value=15),
