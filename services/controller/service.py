@@ -72,7 +72,8 @@ class StampedHistory(Generic[M]):
     `strict` (another control loop's outputs, `keys.tick_output`), stamped before t."""
 
     def __init__(self, sub: Latest[M], strict: bool = False) -> None:
-        self._by_key: dict[str, deque[M]] = {}
+        # Per key: (stamp, message), oldest first; the stamp read once, not at every lookup.
+        self._by_key: dict[str, deque[tuple[float, M]]] = {}
         self._slack = -STRICT if strict else 1e-9
         for key, env in sub.by_key().items():
             self._on(key, env.msg)
@@ -83,30 +84,31 @@ class StampedHistory(Generic[M]):
         if queue is None:
             queue = self._by_key[key] = deque(maxlen=HISTORY)
         stamp = _stamp_of(msg)
-        if queue and stamp < _stamp_of(queue[-1]):
+        if queue and stamp < queue[-1][0]:
             return  # an older sample after a newer one (a restarted publisher's late sample)
-        queue.append(msg)
+        queue.append((stamp, msg))
 
     def at(self, t: float, key: str | None = None) -> M | None:
         """The newest message stamped at or before `t` [s] (on `key`, or on any key)."""
         t += self._slack
         if key is not None:
             queue = self._by_key.get(key)
-            return _newest_until(queue, t) if queue else None
-        best: M | None = None
+            found = _newest_until(queue, t) if queue else None
+            return None if found is None else found[1]
+        best: tuple[float, M] | None = None
         for queue in self._by_key.values():
-            msg = _newest_until(queue, t)
-            if msg is not None and (best is None or _stamp_of(msg) >= _stamp_of(best)):
-                best = msg
-        return best
+            found = _newest_until(queue, t)
+            if found is not None and (best is None or found[0] >= best[0]):
+                best = found
+        return None if best is None else best[1]
 
     def by_key_at(self, t: float) -> dict[str, M]:
         t += self._slack
         out: dict[str, M] = {}
         for key, queue in self._by_key.items():
-            msg = _newest_until(queue, t)
-            if msg is not None:
-                out[key] = msg
+            found = _newest_until(queue, t)
+            if found is not None:
+                out[key] = found[1]
         return out
 
 
@@ -115,10 +117,10 @@ def _stamp_of(msg: BaseModel) -> float:
     return float(stamp) if isinstance(stamp, (int, float)) else -1.0
 
 
-def _newest_until(queue: deque[M], t: float) -> M | None:
-    for msg in reversed(queue):
-        if _stamp_of(msg) <= t:
-            return msg
+def _newest_until(queue: deque[tuple[float, M]], t: float) -> tuple[float, M] | None:
+    for entry in reversed(queue):
+        if entry[0] <= t:
+            return entry
     return None
 
 
