@@ -11,7 +11,8 @@ Frames come from 3 robots in the real arena: wandering under a 10 Hz driver (as 
 (every frame has items in view). Times are CPU ms of this thread per frame; before and after
 run on each frame in turn, alternating which goes first, so both meet the same load.
 
-Run: `.venv/bin/python -m benchmarks.render [--frames N] [--reference]`. Fails if before and
+Run: `.venv/bin/python -m benchmarks.render [--frames N] [--reference] [--truth OUT/truth.jsonl]`
+(--truth: also the frames of a recorded mission, its poses replayed). Fails if before and
 after detect differently; with --reference also counts frames where after differs from the
 full-frame render (the agreement test's reference).
 """
@@ -19,11 +20,13 @@ full-frame render (the agreement test's reference).
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import random
 import sys
 import time
 from collections.abc import Iterator, Sequence
+from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
@@ -177,7 +180,8 @@ def aimed(sim: Simulation, frames: int, seed: int) -> Iterator[str]:
                 item = rng.choice(free)
                 dist, bearing = rng.uniform(0.15, 3.0), rng.uniform(-math.pi, math.pi)
                 x, y = item.x - dist * math.cos(bearing), item.y - dist * math.sin(bearing)
-                if world.distance_to_static(x, y) > 0.3 and all(math.hypot(x - a, y - b) > 0.5 for a, b, _ in taken):
+                inside = world.INTERIOR_X[0] + 0.3 < x < world.INTERIOR_X[1] - 0.3 and abs(y) < world.INTERIOR_Y[1] - 0.3
+                if inside and world.distance_to_static(x, y) > 0.3 and all(math.hypot(x - a, y - b) > 0.5 for a, b, _ in taken):
                     break
             else:
                 x, y, _ = free_pose(rng, taken)
@@ -186,16 +190,39 @@ def aimed(sim: Simulation, frames: int, seed: int) -> Iterator[str]:
         yield from sim.robot_ids
 
 
-def measure(source: str, frames: int, seed: int, reference: bool) -> tuple[RenderStats, RenderStats, int, int, int]:
+def replayed(sim: Simulation, truth: Path, frames: int) -> Iterator[str]:
+    """Robot ids to take a frame of, the robots at the poses a mission's truth.jsonl recorded
+    (10 Hz; the item rules run on them, as in the mission)."""
+    taken = 0
+    for line in truth.read_text().splitlines():
+        record = json.loads(line)
+        if record["k"] != "poses" or taken >= frames:
+            continue
+        for rid, (x, y, yaw) in zip(sim.robot_ids, record["p"], strict=True):
+            sim.teleport(rid, (x, y, yaw))
+        if sim.rules.check(record["t"], {r.robot_id: (r.pose[0], r.pose[1]) for r in sim.robots}):
+            sim._sync_items()
+        for rid in sim.robot_ids:
+            yield rid
+            taken += 1
+
+
+def measure(
+    source: str, frames: int, seed: int, reference: bool, truth: Path | None = None
+) -> tuple[RenderStats, RenderStats, int, int, int]:
     """Before's and after's stats over the same frames; frames where they differ, and (with
     `reference`) where after differs from the full-frame render, and the items it reports."""
-    sim = Simulation(SimConfig(robots=3, seed=seed, camera="render"))
+    robots = 3 if truth is None else len(json.loads(truth.read_text().splitlines()[0])["robots"])
+    sim = Simulation(SimConfig(robots=robots, seed=seed, camera="render"))
     before = Before(sim.arena)
     after = RenderStats(timed=True)
     differ = off = items = 0
     sim.arena.item_detections(sim.robots[0].pose)  # builds the item scene (Before builds its own above)
     try:
-        ids = wandering(sim, frames) if source == "wander" else aimed(sim, frames, seed)
+        if truth is not None:
+            ids = replayed(sim, truth, frames)
+        else:
+            ids = wandering(sim, frames) if source == "wander" else aimed(sim, frames, seed)
         for n, rid in enumerate(ids):
             pose = sim.robot(rid).pose
             runs = {}
@@ -231,6 +258,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.render", description=__doc__)
     parser.add_argument("--frames", type=int, default=600, help="frames per source and seed")
     parser.add_argument("--reference", action="store_true", help="also compare with the full-frame render")
+    parser.add_argument("--truth", type=Path, help="also replay the robot poses of a mission's truth.jsonl (auro up --out)")
     args = parser.parse_args(argv)
     print(
         "CPU ms per frame: total = sync + plan + render + paste + detect (+ bookkeeping); calls and pixels per frame; "
@@ -241,8 +269,11 @@ def main(argv: list[str] | None = None) -> int:
         f"{'detect':>7}   {'none':>5} {'full':>5} {'fb':>3} {'skip':>6}"
     )
     failed = False
-    for source, seed in (("wander", 1), ("wander", 2), ("aimed", 3)):
-        old, new, differ, off, items = measure(source, args.frames, seed, args.reference)
+    sources: list[tuple[str, int, Path | None]] = [("wander", 1, None), ("wander", 2, None), ("aimed", 3, None)]
+    if args.truth is not None:
+        sources.append(("replay", int(json.loads(args.truth.read_text().splitlines()[0])["seed"]), args.truth))
+    for source, seed, truth in sources:
+        old, new, differ, off, items = measure(source, args.frames, seed, args.reference, truth)
         print(f"{source:>6} seed {seed} {new.frames:>4} " + row("before", old).lstrip())
         checks = f"  differ {differ}" + (f", from full frame {off} ({items} items)" if args.reference else "")
         print(f"{'':>16} " + row("after", new).lstrip() + checks)

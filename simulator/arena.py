@@ -413,7 +413,7 @@ class Arena:
         stats.sync += stats.clock() - start
         return camera, centres, draw
 
-    def _near_camera(self, pose: tuple[float, float, float], camera: tuple[float, float, float, float]) -> SceneHints:
+    def _scene_hints(self, pose: tuple[float, float, float], camera: tuple[float, float, float, float]) -> SceneHints:
         """What the item scene knows for `render_frame` about the frame of a robot at `pose`."""
         scene = self._item_scene()
         ids, centres = self._items_in_view()
@@ -475,8 +475,11 @@ class Arena:
 
     def item_detections(self, pose: tuple[float, float, float], stats: RenderStats | None = None) -> list[Detection]:
         """`detection.detect_items(render(pose))` from `render_items`' windows: the detector's
-        colour masks computed on the windows alone and traced in their bounding rectangle."""
+        colour masks computed on the windows alone and traced in their bounding rectangle. What
+        the detector drops anyway is left out (items at the camera plane or cut by the image
+        border that nothing can hide), and the inside of a big item nothing can hide is filled
+        with its colour, not rendered (`_scene_hints`, `render.SceneHints`)."""
         stats = stats if stats is not None else RenderStats()
         camera, centres, draw = self._windowed(pose, stats)
-        near = self._near_camera(pose, camera)
+        near = self._scene_hints(pose, camera)
         return windowed_detections(camera, centres, world.ITEM_DIAMETER / 2, draw, stats, near=near)

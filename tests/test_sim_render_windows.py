@@ -109,7 +109,7 @@ class TestWindows:
             pose = close_up_pose(rng, [(float(x), float(y)) for x, y, _ in centres], [])
             sim.teleport("robot1", pose)
             cam = sim.arena.camera_pose(pose)
-            hints = sim.arena._near_camera(pose, cam)
+            hints = sim.arena._scene_hints(pose, cam)
             split = render.split_rects(cam, centres, RADIUS)
             image = None
             for i, _ in split.rects:
