@@ -363,7 +363,10 @@ def _fill(
     if hints is None:
         return None
     best: tuple[int, Rect] | None = None
+    rects = dict(split.rects)
     for i in window.items:
+        if rects[i].area < MIN_FILL:
+            continue  # the inner rectangle lies in the sphere's own
         q = inner_rect(camera, centres[i], radius)
         if q is not None and (best is None or q.area > best[1].area):
             best = (i, q)
