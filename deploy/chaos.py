@@ -647,17 +647,23 @@ def load_clean(path: Path, options: ChaosOptions) -> int:
     return int(summary["score"])
 
 
-async def run_with_clean(options: ChaosOptions, clean: Path | None = None) -> tuple[ChaosReport, ChaosReport | None]:
+async def run_with_clean(
+    options: ChaosOptions, clean: Path | None = None, *, clean_lockstep: bool = False
+) -> tuple[ChaosReport, ChaosReport | None]:
     """The chaos run beside a clean one of the same mission: the clean run goes first into
     OUT/clean (no kills), unless `clean` names a finished one to reuse. Returns both reports
-    (the clean one is None when reused)."""
+    (the clean one is None when reused). `clean_lockstep`: the clean run in the exact lock step,
+    so its score is the seed's own and not one draw of the default lag's."""
     clean_report = None
     if clean is not None:
         clean_score, source = load_clean(clean, options), str(clean)
     else:
         check_strategy(options.strategy)
         clean_dir = options.out / "clean"
-        clean_report = await run_chaos(replace(options, out=clean_dir, kills=0, victims=None, verify_recording=False))
+        clean_options = replace(options, out=clean_dir, kills=0, victims=None, verify_recording=False)
+        if clean_lockstep:
+            clean_options = replace(clean_options, lockstep=True)
+        clean_report = await run_chaos(clean_options)
         if clean_report.result.exit_code != 0:
             raise RuntimeError(f"the clean run failed: {clean_report.result.reason} {clean_report.result.detail}")
         clean_score, source = clean_report.score, str(clean_dir)

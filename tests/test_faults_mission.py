@@ -8,7 +8,10 @@ time (the runner's own records), the mission runs to its end, the robots drive a
 processes were killed, log.csv is monotone with no item-log tick lost, has the row of every
 ItemLog the simulator published (recorded on chaos's own subscription) and ends on the
 ground-truth score, no two robots claim one item once a restart has settled, and the recording
-verifies. The score is above 0 and at most SCORE_LOSS below the clean run's.
+verifies. The score is above 0 and at most SCORE_LOSS below the clean run's. The clean run is
+in the exact lock step (it scores 35, the same every time): at the default lag a clean run of
+this seed scored 0, 20 and 30 in three runs here, and one that scored 0 failed the test's check
+that the clean mission scores at all.
 
 SCORE_LOSS, two blue items: this mission (2 robots, 60 s, these nine kills) scored clean/chaos
 20/35, 35/10 and 35/25 in three runs of this test (seed 3), and 5/10, 25/30, 10/20 with `auro chaos` on
@@ -45,7 +48,7 @@ class TestEveryProcessKilled:
             start_margin=4.0, end_margin=15.0, namespace="chaos",
         )  # fmt: skip
         assert options.strategy == "fleet"
-        report, clean = await run_with_clean(options)
+        report, clean = await run_with_clean(options, clean_lockstep=True)
         text = format_report(report, len(VICTIMS))
         print(text)  # the figures, with -s
 
