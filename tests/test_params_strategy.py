@@ -197,7 +197,7 @@ class TestTheFileReachesTheStrategy:
 class TestTheFileReachesTheWorldModel:
     def test_the_service_runs_on_the_files_values_and_takes_a_live_set(self, tmp_path: Path) -> None:
         settings, _ = world_model_main.parse_args(["--robots", "2", "--params", str(write(tmp_path, TUNED))])
-        service = WorldModelService(cast(Bus, None), settings)  # the bus is used by run_world_model only
+        service = WorldModelService(cast(Bus, None), settings)  # the bus is used by service.run only
         assert service.model.params == FusionParams(gate=9.2)
         assert service.timing == world_model_params.ServiceParams(pose_wait=0.5)
         reply = settings.params.set(ParamSet(name="fusion.claim_stale", value=4))

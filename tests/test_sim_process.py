@@ -35,7 +35,7 @@ from bus_schema.messages import (
 from bus_schema.messages import (
     Clock as ClockMsg,
 )
-from simulator.service import main
+from simulator.__main__ import main
 
 
 def start_simulator(env: dict[str, str], *args: str) -> subprocess.Popen[bytes]:

@@ -14,7 +14,8 @@ from bus_schema.params import ParamServer, add_params_arg, section_or_refuse, se
 from bus_schema.runtime import run, setup_logging
 from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_or_refuse
 from services.controller import params as controller_params
-from services.controller.service import Controller, ControllerSettings
+from services.controller import service
+from services.controller.service import ControllerSettings
 from services.controller.strategy import available_strategies
 
 
@@ -58,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     setup_logging("controller", settings.robot)
 
     async def _main(bus: Bus, stop: asyncio.Event) -> None:
-        await Controller(bus, settings).run(stop)
+        await service.run(bus, settings, stop)
 
     return run(zsettings, settings.process, serving(params, settings.process, _main))
 

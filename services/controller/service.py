@@ -297,3 +297,8 @@ class Controller:
                 await self.tick(tick)
                 tick = round(tick + s.period, 9)
             await self.clock.sleep_until(grid_at_or_after(tick, s.wake_period))
+
+
+async def run(bus: Bus, settings: ControllerSettings, stop: asyncio.Event) -> None:
+    """Drive `settings.robot` with its strategy until `stop` is set (every service's shape)."""
+    await Controller(bus, settings).run(stop)

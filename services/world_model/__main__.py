@@ -12,12 +12,12 @@ from bus_schema.params import ParamServer, add_params_arg, section_or_refuse, se
 from bus_schema.runtime import run, setup_logging
 from bus_schema.zconfig import ZenohSettings, add_zenoh_args, settings_or_refuse
 from services.world_model import params as wm_params
-from services.world_model.service import WorldModelSettings, run_world_model
+from services.world_model import service
 
 PROCESS = "world_model"
 
 
-def parse_args(argv: list[str] | None) -> tuple[WorldModelSettings, ZenohSettings]:
+def parse_args(argv: list[str] | None) -> tuple[service.WorldModelSettings, ZenohSettings]:
     parser = argparse.ArgumentParser(prog="python -m services.world_model", description=__doc__)
     parser.add_argument("--robots", type=int, default=1, help="fleet size (1..3)")
     parser.add_argument(
@@ -33,7 +33,7 @@ def parse_args(argv: list[str] | None) -> tuple[WorldModelSettings, ZenohSetting
         parser.error(f"--strategy must be a strategy name, got {args.strategy!r}")
     zsettings = settings_or_refuse(parser, args)
     params = ParamServer(wm_params.SECTION, section_or_refuse(parser, args.params, wm_params.SECTION, wm_params.Section))
-    return WorldModelSettings(args.robots, args.strategy, not args.no_obstacles, params), zsettings
+    return service.WorldModelSettings(args.robots, args.strategy, not args.no_obstacles, params), zsettings
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -41,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
     setup_logging("world_model", None)
 
     async def _main(bus: Bus, stop: asyncio.Event) -> None:
-        await run_world_model(bus, settings, stop)
+        await service.run(bus, settings, stop)
 
     return run(zsettings, PROCESS, serving(settings.params, PROCESS, _main))
 

@@ -157,7 +157,7 @@ class WorldModelService:
         )  # fmt: skip
 
 
-async def run_world_model(bus: Bus, settings: WorldModelSettings, stop: asyncio.Event) -> None:
+async def run(bus: Bus, settings: WorldModelSettings, stop: asyncio.Event) -> None:
     if settings.strategy != "fleet":
         log.info("strategy %s does not use the shared world model: idle", settings.strategy)
         await stop.wait()
