@@ -142,7 +142,7 @@ ENTRIES: tuple[Entry, ...] = (
           tick_output=True),
     # --- fleet strategy ----------------------------------------------------------------------
     Entry(keys.WORLD_ITEMS, Kind.TOPIC, m.WorldItems, "the fused item map with claims", ("world_model",), ("controller",),
-          tick_output=True),
+          tick_output=True, rate=world.CAMERA_RATE),
     Entry(keys.WORLD_COVERAGE, Kind.TOPIC, m.WorldCoverage, "when each cell of the floor was last seen", ("world_model",),
           ("controller",), tick_output=True),
     Entry("{robot}/fleet/state", Kind.TOPIC, m.FleetState, "a robot's intent and claims", ("controller",),

@@ -660,9 +660,8 @@ async def run_with_clean(
     else:
         check_strategy(options.strategy)
         clean_dir = options.out / "clean"
-        clean_options = replace(options, out=clean_dir, kills=0, victims=None, verify_recording=False)
-        if clean_lockstep:
-            clean_options = replace(clean_options, lockstep=True)
+        lockstep = options.lockstep or clean_lockstep
+        clean_options = replace(options, out=clean_dir, kills=0, victims=None, verify_recording=False, lockstep=lockstep)
         clean_report = await run_chaos(clean_options)
         if clean_report.result.exit_code != 0:
             raise RuntimeError(f"the clean run failed: {clean_report.result.reason} {clean_report.result.detail}")

@@ -39,7 +39,7 @@ from services.world_model import params as wm_params
 
 log = logging.getLogger("auro.world_model")
 
-PERIOD = 0.1  # [sim s], the camera rate
+PERIOD = 1.0 / world.CAMERA_RATE  # [sim s]: a tick per camera frame
 
 
 @dataclass(frozen=True)
