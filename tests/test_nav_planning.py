@@ -76,6 +76,28 @@ class TestCostmap:
             cm.update_scan((lidar[0] - dx, lidar[1], lidar[2]), angles, raycast(grid, lidar, angles), 0.12, 3.5)
         assert not cm.obstacles.any()
 
+    def test_scan_updates_give_the_costs_of_a_full_recompute(self) -> None:
+        """A scan recomputes the costs only near the cells that flipped: over moving boxes, seen
+        from moving poses, with keep-out discs, the costs equal those computed over the whole grid."""
+        grid = world.occupancy_grid()
+        cm = Costmap(grid)
+        cm.set_keep_out([(-1.0, 0.5, 0.4)])
+        angles = scan_angles()
+        rng = np.random.default_rng(7)
+        for _ in range(40):
+            blocked = np.asarray(grid.data != 0).copy()
+            for _box in range(rng.integers(0, 3)):
+                r0, c0 = grid.cell_of(float(rng.uniform(-3.5, 2.5)), float(rng.uniform(-2.5, 2.5)))
+                blocked[max(r0 - 2, 0) : r0 + 3, max(c0 - 2, 0) : c0 + 3] = True
+            lidar = (float(rng.uniform(-3.5, 2.5)), float(rng.uniform(-2.5, 2.5)), float(rng.uniform(-3.1, 3.1)))
+            version = cm.version
+            cm.update_scan(lidar, angles, raycast(grid, lidar, angles, blocked=blocked), 0.12, 3.5)
+            full = cm._costs(cm.clearance, cm.lethal, cm._keep_out_mask)
+            assert np.array_equal(cm.cost, full)
+            if cm.version != version:
+                assert np.array_equal(cm.clearance, Costmap(grid)._clearance_of(cm.lethal))
+        assert cm.version > 20  # the obstacle layer did change, most of the time
+
     def test_clear_obstacles_forgets_the_obstacle_layer(self) -> None:
         """The clear-costmap recovery drops every mark."""
         cm = Costmap(world.occupancy_grid())

@@ -59,6 +59,10 @@ class Costmap:
         self.static_lethal: B = np.asarray(grid.data != FREE)
         self.obstacles: B = np.zeros_like(self.static_lethal)
         self._static_clearance = self._clearance_of(self.static_lethal)
+        # Centre distances [cells] to the static map's lethal cells, and the largest of them: an
+        # obstacle farther than that from a cell cannot be its nearest lethal cell.
+        self._static_distance: F64 = np.asarray(ndimage.distance_transform_edt(~self.static_lethal), dtype=np.float64)
+        self._reach = math.ceil(float(self._static_distance.max())) + 1
         self.version = 0  # bumped whenever the costs change
         self.lethal: B = self.static_lethal
         self.clearance: F64 = self._static_clearance
@@ -161,8 +165,9 @@ class Costmap:
         keep = self._static_clearance[hr, hc] > p.static_margin
         cleared[hr[keep], hc[keep]] = True
         if not np.array_equal(cleared, self.obstacles):
+            changed = cleared != self.obstacles
             self.obstacles = cleared
-            self._recompute()
+            self._recompute(changed)
 
     def set_keep_out(self, discs: Sequence[tuple[float, float, float]]) -> None:
         """Soft keep-out discs (x, y, radius [m]): free cells inside cost KEEP_OUT, so plans go
@@ -198,15 +203,49 @@ class Costmap:
         d = ndimage.distance_transform_edt(~lethal) * self.resolution
         return np.asarray(np.where(lethal, -self.resolution / 2, d - self.resolution / 2), dtype=np.float64)
 
-    def _recompute(self) -> None:
+    def _obstacle_clearance(self) -> F64:
+        """`_clearance_of(self.lethal)`, computed near the obstacles only. A cell's distance to
+        the nearest lethal cell is the smaller of its distance to the static map's and to the
+        obstacle layer's; the latter needs computing only within `_reach` cells of the obstacles
+        (the distance transform is exact, so the minimum is bit for bit the transform of both)."""
+        rows, cols = np.nonzero(self.obstacles)
+        m = self._reach
+        r0, r1 = max(int(rows.min()) - m, 0), min(int(rows.max()) + m + 1, self.height)
+        c0, c1 = max(int(cols.min()) - m, 0), min(int(cols.max()) + m + 1, self.width)
+        w = (slice(r0, r1), slice(c0, c1))
+        d = self._static_distance.copy()
+        d[w] = np.minimum(d[w], ndimage.distance_transform_edt(~self.obstacles[w]))
+        d *= self.resolution
+        return np.asarray(np.where(self.lethal, -self.resolution / 2, d - self.resolution / 2), dtype=np.float64)
+
+    def _recompute(self, changed: B | None = None) -> None:
+        """Lethal cells, clearance and costs from the layers. `changed`: the obstacle cells that
+        flipped since the last call, when nothing else changed; the costs are then recomputed
+        only within the inflation radius of them (beyond it a cell's cost was, and stays, the
+        same function of a clearance that is unchanged or beyond the inflation radius both
+        before and after), with the same values as a full recompute."""
         p = self.params
         self.lethal = self.static_lethal | self.obstacles
-        self.clearance = self._static_clearance if not self.obstacles.any() else self._clearance_of(self.lethal)
-        d = self.clearance
+        self.clearance = self._static_clearance if not self.obstacles.any() else self._obstacle_clearance()
+        if changed is None:
+            self.cost = self._costs(self.clearance, self.lethal, self._keep_out_mask)
+        else:
+            rows, cols = np.nonzero(changed)
+            m = math.ceil(p.inflation_radius / self.resolution) + 2
+            r0, r1 = max(int(rows.min()) - m, 0), min(int(rows.max()) + m + 1, self.height)
+            c0, c1 = max(int(cols.min()) - m, 0), min(int(cols.max()) + m + 1, self.width)
+            cost = self.cost.copy()
+            w = (slice(r0, r1), slice(c0, c1))
+            cost[w] = self._costs(self.clearance[w], self.lethal[w], self._keep_out_mask[w])
+            self.cost = cost
+        self.version += 1
+
+    def _costs(self, d: F64, lethal: B, keep_out: B) -> npt.NDArray[np.uint8]:
+        """Nav2's costs of cells with clearance `d` [m] (elementwise)."""
+        p = self.params
         decay = MAX_NON_LETHAL * np.exp(-p.cost_scaling_factor * np.maximum(d - p.inscribed_radius, 0.0))
         cost = np.where(d <= p.inflation_radius, decay, 0.0)
         cost = np.where(d < p.inscribed_radius, INSCRIBED, cost)
-        cost = np.where(self._keep_out_mask & (cost < KEEP_OUT), KEEP_OUT, cost)
-        cost = np.where(self.lethal, LETHAL, cost)
-        self.cost = cost.astype(np.uint8)
-        self.version += 1
+        cost = np.where(keep_out & (cost < KEEP_OUT), KEEP_OUT, cost)
+        cost = np.where(lethal, LETHAL, cost)
+        return cost.astype(np.uint8)
