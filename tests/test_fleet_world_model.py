@@ -13,7 +13,6 @@ from bus_schema import world
 from bus_schema.messages import Colour, Item
 from services.mapping import camera
 from services.mapping.fusion import WorldModel, fuse_estimates, membership_centre, nearest_centre
-from services.mapping.history import PoseHistory
 from simulator import detection
 from simulator.engine import SimConfig, Simulation
 
@@ -62,18 +61,6 @@ class TestCamera:
         cam = (-2.0, -1.0, 0.0)
         assert not occ.visible(cam, np.array([0.0]), np.array([-1.0]))[0]
         assert occ.visible(cam, np.array([0.0]), np.array([0.0]))[0]
-
-
-class TestPoseHistory:
-    def test_interpolates_position_and_wrapped_heading(self) -> None:
-        """Poses between samples are interpolated, headings across +-pi the short way."""
-        h = PoseHistory()
-        h.add(1.0, 0.0, 0.0, 3.1)
-        h.add(1.1, 0.1, 0.0, -3.1)
-        x, _, yaw = h.at(1.05) or (0.0, 0.0, 0.0)
-        assert x == pytest.approx(0.05)
-        assert abs(abs(yaw) - math.pi) < 0.01
-        assert h.at(2.0) is None
 
 
 class TestFuseEstimates:

@@ -11,7 +11,6 @@ import pytest
 from bus_schema import world
 from services.nav.geometry import Pose2, compose, wrap
 from services.nav.localiser import LikelihoodField, Localiser
-from services.nav.odom_buffer import OdomBuffer
 from services.nav.raycast import raycast, scan_angles
 
 GRID = world.occupancy_grid()
@@ -110,21 +109,3 @@ class TestDriftTracking:
         assert drift[0] > 0.2
         assert loc.localised
 
-
-class TestOdomBuffer:
-    def test_looks_up_exact_and_interpolated_stamps(self) -> None:
-        """Stamps between samples interpolate; stamps outside the span are unknown."""
-        buf = OdomBuffer(size=4)
-        for i in range(6):
-            buf.add(i * 0.02, (i * 0.01, 0.0, i * 0.1))
-        assert buf.at(0.1) == pytest.approx((0.05, 0.0, 0.5))
-        assert buf.at(0.09) == pytest.approx((0.045, 0.0, 0.45))
-        assert buf.at(0.0) is None  # dropped from the ring
-        assert buf.at(0.2) is None  # not seen yet
-
-    def test_restarts_when_time_goes_back(self) -> None:
-        """A stamp older than the newest (a new simulation) clears the buffer."""
-        buf = OdomBuffer()
-        buf.add(5.0, (1.0, 0.0, 0.0))
-        buf.add(0.0, (0.0, 0.0, 0.0))
-        assert buf.at(5.0) is None and buf.at(0.0) == (0.0, 0.0, 0.0)

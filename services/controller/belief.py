@@ -36,7 +36,8 @@ from services.controller.fleet_types import TOP, FleetParams, Target
 from services.controller.strategy import Snapshot
 from services.mapping import camera
 from services.mapping.fusion import WorldModel, fuse_estimates
-from services.mapping.history import PoseHistory, frame_pose
+from services.mapping.history import frame_pose
+from services.nav.pose_history import PoseHistory
 
 Inputs = Mapping[str, tuple[str, type[BaseModel]]]
 Frame = list[tuple[camera.Measurement, Colour]]  # this robot's newest camera frame, measured
@@ -102,7 +103,7 @@ class Belief(ABC):
 
     def ingest(self, snap: Snapshot, claims: Claims) -> None:
         if snap.pose is not None and snap.pose.localised:
-            self.history.add(snap.pose.stamp, snap.pose.x, snap.pose.y, snap.pose.yaw)
+            self.history.add(snap.pose.stamp, (snap.pose.x, snap.pose.y, snap.pose.yaw))
         self._ingest_map(snap)
         extras = snap.extras
         for msg in extras.get("fleet", {}).values():

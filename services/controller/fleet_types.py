@@ -12,6 +12,7 @@ import numpy as np
 
 from bus_schema.messages import ITEM_VALUES, Colour, NavGoal
 from services.controller.fleet_plan import PlanParams
+from services.mapping.history import FRAME_WAIT
 
 
 class State(StrEnum):
@@ -135,7 +136,7 @@ class FleetParams:
     prospect_min_time: float = 30.0  # ... after at least this long (merged blobs may hide a cluster in a seen zone) [s]
     prospect_stale_age: float = 60.0  # a zone cell not seen for this long is stale [s]
     # --- own camera
-    frame_wait: float = 0.5  # a camera frame may wait this long for the pose at its stamp [s]
+    frame_wait: float = FRAME_WAIT  # a camera frame may wait this long for the pose at its stamp [s]
     pending_frames: int = 5  # at most this many frames wait for their pose
     # --- keep-outs while holding
     keep_out_radius: float = 0.24  # around each cheaper item a holding robot must not drive over (pickup radius + path error) [m]

@@ -45,7 +45,7 @@ from bus_schema.params import ParamServer
 from services.nav.costmap import Costmap
 from services.nav.geometry import Pose2, compose, inverse, wrap
 from services.nav.navigator import GoalSpec, Navigator, StatusEvent, StepResult
-from services.nav.odom_buffer import OdomBuffer
+from services.nav.pose_history import PoseHistory
 from services.nav_planner import params as nav_params
 
 log = logging.getLogger("auro.nav_planner")
@@ -68,7 +68,7 @@ class PoseTracker:
     """map -> odom from the pose service, composed with the newest odometry (tf2's lookup)."""
 
     def __init__(self) -> None:
-        self.odom = OdomBuffer()
+        self.odom = PoseHistory()
         self.map_from_odom: Pose2 | None = None
         self.fixed_at = -math.inf  # stamp of the map pose that fixed map -> odom [s]
         self.localised = True

@@ -23,7 +23,7 @@ from bus_schema.messages import LaserScan, Odometry, RobotPose
 from bus_schema.params import ParamServer
 from services.nav.geometry import Pose2, wrap
 from services.nav.localiser import Localiser
-from services.nav.odom_buffer import OdomBuffer
+from services.nav.pose_history import PoseHistory
 from services.pose import params as pose_params
 
 log = logging.getLogger("auro.pose")
@@ -49,7 +49,7 @@ class PoseService:
         grid = world.occupancy_grid(settings.with_obstacles)
         self.localiser = Localiser(grid, settings.initial_pose, pose_params.localiser_params(settings.params.current))
         settings.params.watch(self._retune)
-        self.odom = OdomBuffer()
+        self.odom = PoseHistory()
         self.pending: LaserScan | None = None
         self._key = keys.pose(settings.robot)
         self._key_10hz = keys.pose_10hz(settings.robot)

@@ -18,6 +18,7 @@ from pydantic import BaseModel
 
 from bus_schema.params import apply, group, group_model, section_model, spec
 from services.mapping.fusion import FusionParams
+from services.mapping.history import FRAME_WAIT
 
 SECTION = "world_model"
 
@@ -28,7 +29,7 @@ class ServiceParams:
     coverage_period: between two `world/coverage` messages [sim s]; stats_period: between two
     log lines of counts [sim s]."""
 
-    pose_wait: float = 0.3
+    pose_wait: float = FRAME_WAIT  # the same wait as the controller's own frames
     coverage_period: float = 1.0
     stats_period: float = 30.0
 

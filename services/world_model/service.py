@@ -34,7 +34,8 @@ from bus_schema.messages import (
 )
 from bus_schema.params import ParamServer
 from services.mapping.fusion import WorldModel
-from services.mapping.history import PoseHistory, frame_pose
+from services.mapping.history import frame_pose
+from services.nav.pose_history import PoseHistory
 from services.world_model import params as wm_params
 
 log = logging.getLogger("auro.world_model")
@@ -76,7 +77,7 @@ class WorldModelService:
     def on_pose(self, robot: str, env: Envelope[RobotPose]) -> None:
         m = env.msg
         if m.localised:
-            self.poses[robot].add(m.stamp, m.x, m.y, m.yaw)
+            self.poses[robot].add(m.stamp, (m.x, m.y, m.yaw))
 
     def _others(self, robot: str, stamp: float) -> list[tuple[float, float]]:
         out = []
@@ -93,7 +94,7 @@ class WorldModelService:
         self.pending[robot].append(msg)
         keep: list[ItemList] = []
         for frame in sorted(self.pending[robot], key=lambda m: m.stamp):
-            pose, waits = frame_pose(self.poses[robot], frame.stamp, now, wait=self.timing.pose_wait, late_slack=0.05)
+            pose, waits = frame_pose(self.poses[robot], frame.stamp, now, wait=self.timing.pose_wait)
             if waits:
                 keep.append(frame)
                 continue
