@@ -24,7 +24,7 @@ import numpy as np
 import numpy.typing as npt
 
 from bus_schema import world
-from bus_schema.angles import wrap_array
+from bus_schema.angles import wrap, wrap_array
 from bus_schema.messages import Colour
 from services.mapping import camera
 from services.mapping.camera import Occlusion
@@ -291,7 +291,7 @@ class Explorer:
                 if world.distance_to_static(float(x), float(y), with_obstacles) < clearance:
                     continue
                 for k in range(headings):
-                    yaw = math.remainder(2 * math.pi * k / headings, 2 * math.pi)
+                    yaw = wrap(2 * math.pi * k / headings)
                     cam = camera.camera_pose(float(x), float(y), yaw)
                     view = camera.in_view(cam, cells_x, cells_y, margin=0.05, near=0.0, far=camera.RELIABLE_RANGE[1])
                     idx = np.flatnonzero(view)

@@ -33,6 +33,7 @@ import numpy as np
 import numpy.typing as npt
 
 from bus_schema import world
+from bus_schema.angles import wrap
 from bus_schema.messages import ITEM_VALUES, Colour, Item
 from services.mapping import camera
 from services.mapping.camera import Measurement, Occlusion
@@ -367,7 +368,7 @@ class WorldModel:
         for x, y in others:
             r = math.hypot(x - cam[0], y - cam[1])
             b = math.atan2(y - cam[1], x - cam[0])
-            gap = abs(math.remainder(b - bearing, 2 * math.pi))
+            gap = abs(wrap(b - bearing))
             if gap < width + math.asin(min(1.0, camera.ITEM_RADIUS / max(r, 0.1))) + 0.02:
                 return True
         return False
