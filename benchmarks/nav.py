@@ -1,6 +1,7 @@
 """Navigation costs on the arena map: global planning per query (p50 / p99 over random start/goal
 pairs, cold = costmap changed so the graph and the Dijkstra tree are rebuilt, warm = same goal
-again), the 20 Hz control tick, the obstacle-layer update per scan and the localiser per scan.
+again), the 20 Hz control tick, the obstacle-layer update per scan, the same update against the full
+recompute it replaced (one run, the same scans, alternating) and the localiser per scan.
 
 `.venv/bin/python -m benchmarks.nav [--queries N] [--seed S]`
 """
@@ -94,6 +95,45 @@ def bench_control() -> None:
     print(f"  {done} goals in {t:.0f} s sim; navigation CPU per sim second: {share * 1e3:.1f} ms ({share * 100:.2f} % of a core)")
 
 
+class FullRecompute(Costmap):
+    """The obstacle layer's previous update: clearance and costs of the whole grid at every change."""
+
+    def _recompute(self, changed: object = None) -> None:
+        self.lethal = self.static_lethal | self.obstacles
+        self.clearance = self._static_clearance if not self.obstacles.any() else self._clearance_of(self.lethal)
+        self.cost = self._costs(self.clearance, self.lethal, self._keep_out_mask)
+        self.version += 1
+
+
+def bench_obstacle_layer(scans: int) -> None:
+    """A robot watches another drive past it (a 0.3 m box on a circle 1 m away), one scan per
+    position, into two costmaps: the current windowed update and the full recompute before it.
+    Each scan goes to both, in alternating order; their costs are compared after every scan."""
+    grid = world.occupancy_grid()
+    current, full = Costmap(grid), FullRecompute(grid)
+    angles = scan_angles()
+    lidar = compose(world.start_pose("robot1", 1), (world.LIDAR_POSITION[0], 0.0, 0.0))
+    times: dict[str, list[float]] = {"current": [], "full": []}
+    equal = True
+    half = round(0.15 / grid.resolution)
+    for k in range(scans):
+        a = 2 * math.pi * k / 60
+        r, c = grid.cell_of(lidar[0] + 1.0 * math.cos(a) + 0.5, lidar[1] + 1.0 * math.sin(a))
+        seen = grid.data.copy()
+        seen[max(r - half, 0) : r + half + 1, max(c - half, 0) : c + half + 1] = 100
+        ranges = raycast(world.OccupancyGrid(seen, grid.resolution, grid.origin), lidar, angles)
+        order = (("current", current), ("full", full)) if k % 2 == 0 else (("full", full), ("current", current))
+        for name, cm in order:
+            t0 = time.perf_counter()
+            cm.update_scan(lidar, angles, ranges, 0.12, 3.5)
+            times[name].append(time.perf_counter() - t0)
+        equal = equal and bool(np.array_equal(current.cost, full.cost) and np.array_equal(current.clearance, full.clearance))
+    cur, old = np.median(times["current"]), np.median(times["full"])
+    print(f"obstacle layer per scan, full recompute ({scans}):  {pct(times['full'])}")
+    print(f"obstacle layer per scan, windowed ({scans}):        {pct(times['current'])}")
+    print(f"  median ratio full / windowed {old / cur:.2f}; costs and clearance equal after every scan: {equal}")
+
+
 def bench_localiser(rng: np.random.Generator) -> None:
     grid = world.occupancy_grid()
     angles = scan_angles()
@@ -115,11 +155,13 @@ def bench_localiser(rng: np.random.Generator) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.nav", description=__doc__)
     parser.add_argument("--queries", type=int, default=300, help="random start/goal pairs")
+    parser.add_argument("--scans", type=int, default=300, help="scans of the moving-obstacle comparison")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     rng = np.random.default_rng(args.seed)
     bench_planner(args.queries, rng)
     bench_control()
+    bench_obstacle_layer(args.scans)
     bench_localiser(rng)
     return 0
 
