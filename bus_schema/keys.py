@@ -32,6 +32,7 @@ SIM_TRUTH = "sim/truth"
 SIM_MISSION = "sim/mission"
 SIM_ITEM_LOG_HISTORY = "sim/item_log_history"  # queryable: ItemLogHistoryRequest -> ItemLogHistory
 SIM_ESTOP = "sim/estop"  # EStopState: the e-stop state the simulator applied, latched
+SIM_TELEPORT = "sim/teleport"  # queryable: Teleport -> TeleportResponse (tests, fault injection)
 SVC_ITEM_ASSESSMENT = "svc/item_assessment"
 SVC_RANDOM_GOAL = "svc/random_goal"
 
@@ -69,6 +70,11 @@ def pose(robot: str) -> str:
 
 
 POSE_10HZ_PERIOD = 0.1  # [sim s] `pose_10hz` carries the pose at every multiple of this
+
+
+def pose_initial(robot: str) -> str:
+    """Queryable: an initial pose, or global relocalisation, for the robot's pose service (ROS's `/initialpose`)."""
+    return f"{_chunk(robot, 'robot')}/pose/initial"
 
 
 def pose_10hz(robot: str) -> str:
@@ -190,15 +196,16 @@ def relative(absolute_key: str, namespace: str = DEFAULT_NAMESPACE) -> str:
 
 def _validate() -> None:
     examples = [
-        CLOCK, ITEM_HOLDERS, ITEM_LOG, ESTOP, SIM_ESTOP, SIM_TRUTH, SIM_MISSION, SIM_ITEM_LOG_HISTORY, SVC_ITEM_ASSESSMENT,
-        SVC_RANDOM_GOAL, pace("controller-robot1"), alive("nav_planner-robot1"),
+        CLOCK, ITEM_HOLDERS, ITEM_LOG, ESTOP, SIM_ESTOP, SIM_TRUTH, SIM_MISSION, SIM_ITEM_LOG_HISTORY, SIM_TELEPORT,
+        SVC_ITEM_ASSESSMENT, SVC_RANDOM_GOAL, pace("controller-robot1"), alive("nav_planner-robot1"),
         alive_pace("nav_planner-robot1"), alive_pace_input("pose-robot1"), ALL, ALL_ALIVE, ALL_PACE, ALL_PACE_ALIVE,
         ALL_PACE_INPUT_ALIVE, ALL_POSES, ALL_POSES_10HZ,
         ALL_STATES, ALL_SCANS, ALL_ITEMS, ALL_CAMERAS, ALL_PLANS, ALL_NAV_STATUS,
         WORLD_ITEMS, WORLD_COVERAGE, ALL_FLEET_STATES,
     ]  # fmt: skip
     per_robot = (
-        cmd_vel, odom, scan, items, camera, pose, pose_10hz, state, nav_goal, nav_cancel, nav_feedback, nav_status, nav_plan,
+        cmd_vel, odom, scan, items, camera, pose, pose_initial, pose_10hz, state, nav_goal, nav_cancel, nav_feedback, nav_status,
+        nav_plan,
     )  # fmt: skip
     examples.extend(fn("robot1") for fn in (*per_robot, fleet_state))
     for key in examples:

@@ -10,7 +10,7 @@ import math
 from enum import StrEnum
 from typing import Annotated
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Stamp = Annotated[float, Field(ge=0.0, allow_inf_nan=False, description="sim time [s]")]
@@ -120,6 +120,38 @@ class RobotPose(Message):
     y: Coord = Field(description="map-frame y [m]")
     yaw: Yaw
     localised: bool = Field(True, description="false while the estimate is not trusted")
+
+
+class InitialPose(Message):
+    """Where the robot is, told to its pose service at run time (ROS's `/initialpose`), or a request
+    to relocalise globally (AMCL's `reinitialize_global_localization`)."""
+
+    x: Coord | None = Field(None, description="map-frame x [m]; null with global_localisation")
+    y: Coord | None = Field(None, description="map-frame y [m]; null with global_localisation")
+    yaw: Yaw | None = Field(None, description="map-frame heading [rad]; null with global_localisation")
+    covariance: list[Finite] | None = Field(
+        None, min_length=9, max_length=9,
+        description="3x3 row-major covariance of x [m], y [m], yaw [rad] (only the diagonal is used); "
+        "null: the localiser's initial_sigma. An xy std above its localised_sigma spreads particles there",
+    )  # fmt: skip
+    global_localisation: bool = Field(False, description="forget the pose and relocalise over the whole map")
+
+    @model_validator(mode="after")
+    def _pose_or_global(self) -> InitialPose:
+        given = [v is not None for v in (self.x, self.y, self.yaw)]
+        if self.global_localisation and any(given):
+            raise ValueError("global_localisation takes no x, y, yaw")
+        if not self.global_localisation and not all(given):
+            raise ValueError("x, y and yaw are required unless global_localisation is set")
+        if self.covariance is not None and min(self.covariance[0], self.covariance[4], self.covariance[8]) < 0:
+            raise ValueError("the covariance's diagonal must not be negative")
+        return self
+
+
+class InitialPoseResponse(Message):
+    accepted: bool
+    reason: str = Field("", max_length=256)
+    stamp: Stamp = Field(description="the odometry stamp the pose was applied at [s]")
 
 
 # --- items -------------------------------------------------------------------------------
@@ -330,6 +362,23 @@ class EStopState(Message):
     source: str = Field("", max_length=64, description="who asked for it; 'start' for the initial state")
     command_id: str = Field("", max_length=64, description="the applied EStop's command_id")
     since: Stamp = Field(description="sim time the current state began [s]")
+
+
+class Teleport(Message):
+    """Carry a robot to a map pose at run time (tests and fault injection: a kidnapped robot)."""
+
+    robot_id: RobotId
+    x: Coord = Field(description="map-frame x [m]")
+    y: Coord = Field(description="map-frame y [m]")
+    yaw: Yaw
+    reset_odometry: bool = Field(False, description="restart odometry at zero there (false: it goes on unbroken, "
+                                 "as encoders that did not see the robot carried off)")  # fmt: skip
+
+
+class TeleportResponse(Message):
+    accepted: bool
+    reason: str = Field("", max_length=256)
+    stamp: Stamp = Field(description="sim time the robot was moved at [s]")
 
 
 # --- ground truth (simulator -> recorder, tests, benchmarks; never robot logic) ---------------

@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Any
 
 import zenoh
-from annotated_types import Ge
+from annotated_types import Ge, Le
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import seed as hypothesis_seed
 from hypothesis import strategies as st
@@ -50,6 +50,7 @@ from bus_schema.messages import (
     Clock,
     EStop,
     FsmState,
+    InitialPose,
     ItemAssessmentRequest,
     ItemHolders,
     ItemList,
@@ -69,6 +70,7 @@ from bus_schema.messages import (
     RobotPose,
     ServiceError,
     SimTruth,
+    Teleport,
     Twist,
 )
 from bus_schema.world import DEFAULT_STRATEGY, MAX_ROBOTS, robot_ids
@@ -149,6 +151,14 @@ EXAMPLES: dict[type[BaseModel], dict[str, Any]] = {
     EStop: {"stamp": 1.0, "engaged": False, "source": "fuzz"},
     SimTruth: {"stamp": 1.0, "robots": [_ROBOT_TRUTH], "items": [_ITEM_TRUTH], "score": 0},
     MissionInfo: {"stamp": 1.0, "robots": 1, "seed": 0, "duration": 60.0, "obstacles": True, "camera": "fast"},
+    InitialPose: {
+        "x": -3.5,
+        "y": 0.0,
+        "yaw": 0.0,
+        "covariance": [0.01, 0.0, 0.0, 0.0, 0.01, 0.0, 0.0, 0.0, 0.01],
+        "global_localisation": False,
+    },
+    Teleport: {"robot_id": "robot1", "x": -3.5, "y": 0.0, "yaw": 0.0, "reset_odometry": False},
 }
 
 
@@ -303,7 +313,7 @@ def field_strategy(tp: Any, constraints: list[Any] | None = None) -> st.SearchSt
         (item,) = typing.get_args(tp)
         element = field_strategy(item)
         lo, hi = b.get("min_length", 0), b.get("max_length", 64)
-        short = st.lists(element, min_size=lo, max_size=min(hi, _CHUNK_LIST))
+        short = st.lists(element, min_size=lo, max_size=max(lo, min(hi, _CHUNK_LIST)))
         longest = element.map(lambda e: [e] * hi)  # every list at its limit, cheaply
         return st.one_of(short, longest) if hi > _CHUNK_LIST else short
     if origin is tuple:
@@ -354,6 +364,7 @@ def _outside_arena() -> st.SearchStrategy[tuple[float, float]]:
 
 # Where a field's hostile values need knowledge of the world, not only of the schema.
 _UNREACHABLE = st.one_of(_inside_obstacle(), _outside_arena())
+_COORD = field_strategy(float, [Ge(-10.0), Le(10.0)])  # a map coordinate or heading the schema takes
 _FUZZ_GOAL_ID = st.text("abcdef0123456789", min_size=1, max_size=8).map(lambda t: f"fuzz-{t}")
 
 
@@ -366,6 +377,18 @@ HOSTILE_OVERRIDES: dict[type[BaseModel], Callable[[], st.SearchStrategy[Any]]] =
     NavGoal: lambda: _UNREACHABLE.flatmap(_unreachable_goal),
     # A cancel for a goal that is not active (null would cancel the controller's goal: a legal act).
     NavCancel: lambda: valid(NavCancel, goal_id=_FUZZ_GOAL_ID),
+    # InitialPose's validator takes a pose or global relocalisation, never a mix of them.
+    InitialPose: lambda: st.one_of(
+        valid(InitialPose, x=st.none(), y=st.none(), yaw=st.none(), covariance=st.none(), global_localisation=st.just(True)),
+        valid(
+            InitialPose,
+            x=_COORD,
+            y=_COORD,
+            yaw=_COORD,
+            global_localisation=st.just(False),
+            covariance=st.none() | st.lists(field_strategy(float, [Ge(0.0)]), min_size=9, max_size=9),
+        ),
+    ),
     # The fastest commands the schema allows, beyond the robot's limits.
     Twist: lambda: valid(
         Twist,

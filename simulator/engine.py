@@ -24,7 +24,7 @@ from bus_schema import world
 from simulator import detection
 from simulator.arena import Arena
 from simulator.items import ItemEvent, ItemRules
-from simulator.kinematics import Pose, WheelOdometry, clamp_command, integrate, relative
+from simulator.kinematics import Pose, WheelOdometry, clamp_command, compose, integrate, relative
 from simulator.render import RenderStats
 
 log = logging.getLogger("auro.simulator.engine")
@@ -112,15 +112,20 @@ class Simulation:
     def robot(self, robot_id: str) -> RobotState:
         return self.robots[self.robot_ids.index(robot_id)]
 
-    def teleport(self, robot_id: str, pose: Pose) -> None:
-        """Put a robot at a map pose (tests, benchmarks); odometry restarts from there."""
+    def teleport(self, robot_id: str, pose: Pose, reset_odometry: bool = True) -> None:
+        """Put a robot at a map pose (tests, benchmarks, a kidnapping); odometry restarts from
+        there, or with `reset_odometry` false goes on unbroken, as encoders that did not see the
+        robot carried off (its odom frame moves with the robot)."""
         robot = self.robot(robot_id)
         robot.pose = pose
         self.arena.place_robot(robot.index, *pose)
         robot.distance = self.arena.contact(robot.index, CONTACT_REACH)[0]
-        robot.odom.start = pose
-        robot.odom.pose = (0.0, 0.0, 0.0)
-        robot.odom_pose = (0.0, 0.0, 0.0)
+        if reset_odometry:
+            robot.odom.start = pose
+            robot.odom.pose = (0.0, 0.0, 0.0)
+            robot.odom_pose = (0.0, 0.0, 0.0)
+        else:
+            robot.odom.start = compose(pose, relative(robot.odom.pose, (0.0, 0.0, 0.0)))  # pose ∘ odom⁻¹
 
     # --- commands -------------------------------------------------------------------------
 

@@ -43,10 +43,12 @@ from bus_schema.messages import (
     PaceAck,
     RobotTruth,
     SimTruth,
+    Teleport,
+    TeleportResponse,
     Twist,
 )
 from simulator.detection import detect_items
-from simulator.engine import SimConfig, Simulation
+from simulator.engine import TOUCH, SimConfig, Simulation
 from simulator.items import COLOUR_ORDER
 from simulator.pacing import ClockSchedule, PaceGate, WallPacer, participant_name
 from simulator.referee import Referee, TruthLog, write_json_atomic
@@ -238,6 +240,34 @@ class Publisher:
         self.bus.publish(keys.SIM_TRUTH, truth)
 
 
+def teleport(sim: Simulation, request: Teleport) -> TeleportResponse:
+    """`sim/teleport`: carry a robot to a map pose (`Simulation.teleport`), or refuse with a reason:
+    an unknown robot, or a pose where its body would be outside the arena or touch a wall, an
+    obstacle or another robot (the robot stays where it was)."""
+
+    def refuse(reason: str) -> TeleportResponse:
+        log.warning("teleport refused at sim %.2f s: %s", sim.time, reason)
+        return TeleportResponse(accepted=False, reason=reason, stamp=sim.time)
+
+    if request.robot_id not in sim.robot_ids:
+        return refuse(f"no robot {request.robot_id} in this simulation ({', '.join(sim.robot_ids)})")
+    (x0, x1), (y0, y1) = world.INTERIOR_X, world.INTERIOR_Y
+    if not (x0 < request.x < x1 and y0 < request.y < y1):
+        return refuse(f"({request.x:.2f}, {request.y:.2f}) is outside the arena")
+    robot = sim.robot(request.robot_id)
+    before, start, odom, odom_pose = robot.pose, robot.odom.start, robot.odom.pose, robot.odom_pose
+    pose = (request.x, request.y, request.yaw)
+    sim.teleport(request.robot_id, pose, reset_odometry=request.reset_odometry)
+    if robot.distance <= TOUCH:  # measured by the teleport at the new pose
+        sim.teleport(request.robot_id, before, reset_odometry=False)
+        robot.odom.start, robot.odom.pose, robot.odom_pose = start, odom, odom_pose  # exactly as they were
+        return refuse(f"{request.robot_id}'s body at ({request.x:.2f}, {request.y:.2f}, {request.yaw:.2f}) would touch "
+                      "a wall, an obstacle or a robot")  # fmt: skip
+    log.warning("sim %.2f s: %s teleported from (%.2f, %.2f, %.2f) to (%.2f, %.2f, %.2f), odometry %s", sim.time,
+                request.robot_id, *before, *pose, "reset" if request.reset_odometry else "unbroken")  # fmt: skip
+    return TeleportResponse(accepted=True, stamp=sim.time)
+
+
 class Every:
     """Fires at a fixed sim-time period, on the first step at or after each due time."""
 
@@ -351,6 +381,7 @@ def _write_referee(settings: Settings, referee: Referee, stamp: float, final: bo
 async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Event, referee: Referee) -> None:
     out = Publisher(bus, sim, settings)
     bus.serve(keys.SIM_ITEM_LOG_HISTORY, ItemLogHistoryRequest, out.item_log_history)
+    bus.serve(keys.SIM_TELEPORT, Teleport, lambda request: teleport(sim, request))
     wake = asyncio.Event()
 
     acks: dict[str, float] = {}

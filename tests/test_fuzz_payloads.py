@@ -65,8 +65,8 @@ class TestStrategies:
             assert {keys.fleet_state(robot), keys.nav_goal(robot), keys.cmd_vel(robot)} <= rels
         assert {keys.WORLD_ITEMS, keys.WORLD_COVERAGE, keys.ITEM_LOG, keys.SIM_ITEM_LOG_HISTORY} <= rels
         assert {t.rel for t in found if t.query} == {
-            keys.SIM_ITEM_LOG_HISTORY, keys.SVC_ITEM_ASSESSMENT, keys.SVC_RANDOM_GOAL,
-            *(k(r) for r in world.robot_ids(2) for k in (keys.nav_goal, keys.nav_cancel)),
+            keys.SIM_ITEM_LOG_HISTORY, keys.SIM_TELEPORT, keys.SVC_ITEM_ASSESSMENT, keys.SVC_RANDOM_GOAL,
+            *(k(r) for r in world.robot_ids(2) for k in (keys.nav_goal, keys.nav_cancel, keys.pose_initial)),
             *(f"{p}/param/{verb}" for verb in ("get", "set")
               for p in registry.process_names(registry.BY_KEY["{process}/param/get"].publishers, world.robot_ids(2))),
         }  # fmt: skip

@@ -107,6 +107,13 @@ class Localiser:
         self.updates = 0
         self.rejected = 0
 
+    def reset(self, map_pose: Pose2, odom_pose: Pose2, sigma: tuple[float, float, float]) -> None:
+        """Track again from `map_pose`, the robot's map pose at odom pose `odom_pose`, with std
+        `sigma` [m, m, rad] (a relocalisation's result or an initial pose given at run time)."""
+        self.map_from_odom = compose(map_pose, inverse(odom_pose))
+        self.cov = np.diag([sigma[0] ** 2, sigma[1] ** 2, sigma[2] ** 2])
+        self._last_odom = odom_pose
+
     def map_pose(self, odom_pose: Pose2) -> Pose2:
         """Map-frame pose of base_footprint for an odom-frame pose."""
         return compose(self.map_from_odom, odom_pose)
