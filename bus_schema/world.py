@@ -50,8 +50,13 @@ CLUSTER_OBSTACLE_CELLS = frozenset({(1, 1), (1, -1), (-1, 1), (-1, -1)})
 # --- robot (TurtleBot3 Waffle Pi) --------------------------------------------------------
 
 WHEEL_SEPARATION = 0.287  # [m]
+WHEEL_DIAMETER = 0.066  # [m]
 MAX_LINEAR = 0.26  # [m/s]
 MAX_ANGULAR = 1.82  # [rad/s]
+# The Gazebo model's `max_wheel_acceleration` (turtlebot3_waffle_pi/model.sdf). gazebo_ros_diff_drive
+# applies it to each wheel's rim speed (joint rate times radius), so it is [m/s²] at the rim, the
+# same 1.0 m/s² of linear acceleration; 1.0 / 0.033 = 30.3 rad/s² of the wheel.
+MAX_WHEEL_ACCELERATION = 1.0  # [m/s²]
 BODY_SIZE = (0.265, 0.265)  # body box x, y [m]
 BODY_OFFSET_X = -0.064  # body box centre behind the origin [m]
 BODY_HEIGHT = 0.14  # body box height [m]
@@ -67,6 +72,13 @@ LIDAR_POSITION = (-0.064, 0.0, 0.121)  # robot frame [m]
 LIDAR_SAMPLES = 360
 LIDAR_RANGE = (0.12, 3.5)  # [m]
 LIDAR_RATE = 5.0  # [Hz]
+LIDAR_NOISE = 0.01  # Gaussian range noise, standard deviation [m] (mean 0), as the model's base_scan
+
+# What the simulator runs with unless told (`python -m simulator`, `auro up`, SimConfig): the Gazebo
+# model's robot. 0 turns either off (unlimited acceleration, noiseless ranges); these two lines are
+# the only place the defaults are set.
+DEFAULT_WHEEL_ACCELERATION = MAX_WHEEL_ACCELERATION  # [m/s²] at the wheel rim
+DEFAULT_LIDAR_NOISE = LIDAR_NOISE  # [m]
 
 # Nominal rates [samples per sim second] of the simulator's streams and the nav controller, as
 # DESIGN.md gives them; the bus registry quotes them (`registry.Entry.rate`).

@@ -59,6 +59,9 @@ def _register_up(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
 
 def _params(args: argparse.Namespace, out: Path) -> dict[str, str]:
     extra = [f"--odom-noise {args.odom_noise:g}"] if args.odom_noise is not None else []
+    # The robot's dynamics go on only when given, so that otherwise the simulator's defaults hold.
+    dynamics = (("--wheel-accel", getattr(args, "wheel_accel", None)), ("--lidar-noise", getattr(args, "lidar_noise", None)))
+    extra += [f"{flag} {value:g}" for flag, value in dynamics if value is not None]
     if getattr(args, "lockstep", False):
         extra.append("--lag 0")
     sim_extra = " ".join(extra)

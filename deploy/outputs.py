@@ -12,6 +12,7 @@ import uuid
 from pathlib import Path
 from typing import Any
 
+from bus_schema import world
 from deploy import referee
 from deploy.progress import MissionMonitor
 from deploy.provenance import git_state
@@ -46,6 +47,11 @@ def clean_outputs(out: Path) -> None:
             shutil.rmtree(out / name)
 
 
+def _or_default(value: float | None, default: float) -> float:
+    """A simulator flag's value as the simulator ran with it: `value`, or its default when not given."""
+    return default if value is None else value
+
+
 def build_summary(
     args: argparse.Namespace, result: RunResult, monitor: MissionMonitor, missing: list[str], out: Path
 ) -> dict[str, Any]:
@@ -61,6 +67,9 @@ def build_summary(
         "camera": args.camera,
         "obstacles": not args.no_obstacles,
         "odom_noise": args.odom_noise,
+        # The simulator's robot dynamics as they ran: the flag's value, or the simulator's default.
+        "wheel_accel": _or_default(getattr(args, "wheel_accel", None), world.DEFAULT_WHEEL_ACCELERATION),
+        "lidar_noise": _or_default(getattr(args, "lidar_noise", None), world.DEFAULT_LIDAR_NOISE),
         "lockstep": args.lockstep,
         "compose": getattr(args, "compose", False),
         "sim_seconds": round(sim_seconds, 4),

@@ -7,7 +7,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from bus_schema.world import DEFAULT_STRATEGY, MAX_ROBOTS
+from bus_schema.world import DEFAULT_LIDAR_NOISE, DEFAULT_STRATEGY, DEFAULT_WHEEL_ACCELERATION, MAX_ROBOTS
 from bus_schema.zconfig import DEFAULT_PORT, port
 from deploy import argtypes as a
 from deploy import procfile
@@ -26,6 +26,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--no-obstacles", action="store_true", help="remove the four static obstacles")
     p.add_argument("--odom-noise", type=a.non_negative, default=None, help="odometry noise for the simulator (default: its own)")
+    p.add_argument(
+        "--wheel-accel",
+        type=a.non_negative,
+        metavar="M_S2",
+        help="the simulator's wheel acceleration limit [m/s² at the rim], 0 = unlimited "
+        f"(default {DEFAULT_WHEEL_ACCELERATION:g}, the TurtleBot3 Gazebo model's max_wheel_acceleration)",
+    )
+    p.add_argument(
+        "--lidar-noise",
+        type=a.non_negative,
+        metavar="M",
+        help=f"the simulator's Gaussian lidar range noise [m], 0 = exact ranges (default {DEFAULT_LIDAR_NOISE:g}, the model's)",
+    )
     p.add_argument(
         "--lockstep",
         action="store_true",

@@ -25,6 +25,15 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--camera", choices=("fast", "render"), default="fast", help="analytic or rendered detections")
     parser.add_argument("--camera-rate", type=float, default=world.CAMERA_RATE, help="detections per sim second [Hz]")
     parser.add_argument("--odom-noise", type=float, default=0.0, help="odometry drift; 0 = exact encoders")
+    parser.add_argument(
+        "--wheel-accel", type=float, default=world.DEFAULT_WHEEL_ACCELERATION, metavar="M_S2",
+        help="each wheel's acceleration limit [m/s² at the rim], as the Gazebo model's max_wheel_acceleration; "
+        "0 = unlimited (default %(default)g)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--lidar-noise", type=float, default=world.DEFAULT_LIDAR_NOISE, metavar="M",
+        help="Gaussian lidar range noise, standard deviation [m]; 0 = exact ranges (default %(default)g)",
+    )  # fmt: skip
     parser.add_argument("--no-obstacles", action="store_true", help="remove the four obstacles")
     parser.add_argument("--lag", type=float, default=0.05, help="how far sim time may run past a paced participant [s]")
     parser.add_argument("--stall-timeout", type=float, default=2.0, help="skip a participant blocked this long [wall s]")
@@ -52,6 +61,8 @@ def parse_settings(parser: argparse.ArgumentParser, args: argparse.Namespace) ->
         ("--duration", args.duration),
         ("--camera-rate", args.camera_rate),
         ("--odom-noise", args.odom_noise),
+        ("--wheel-accel", args.wheel_accel),
+        ("--lidar-noise", args.lidar_noise),
         ("--lag", args.lag),
         ("--stall-timeout", args.stall_timeout),
         ("--await-timeout", args.await_timeout),
@@ -75,6 +86,10 @@ def parse_settings(parser: argparse.ArgumentParser, args: argparse.Namespace) ->
         parser.error(f"--camera-rate must be in (0, 100] Hz, got {args.camera_rate}")
     if not 0 <= args.odom_noise <= 0.5:
         parser.error(f"--odom-noise must be in [0, 0.5], got {args.odom_noise}")
+    if args.wheel_accel < 0:
+        parser.error(f"--wheel-accel must be >= 0 m/s² (0 = unlimited), got {args.wheel_accel}")
+    if args.lidar_noise < 0:
+        parser.error(f"--lidar-noise must be >= 0 m (0 = exact ranges), got {args.lidar_noise}")
     if not 0 <= args.lag <= 10:
         parser.error(f"--lag must be in [0, 10] sim seconds, got {args.lag}")
     if args.stall_timeout <= 0:
@@ -95,6 +110,8 @@ def parse_settings(parser: argparse.ArgumentParser, args: argparse.Namespace) ->
         camera=args.camera,
         camera_rate=args.camera_rate,
         odom_noise=args.odom_noise,
+        wheel_accel=args.wheel_accel,
+        lidar_noise=args.lidar_noise,
         obstacles=not args.no_obstacles,
         lag=args.lag,
         stall_timeout=args.stall_timeout,

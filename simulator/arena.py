@@ -242,18 +242,25 @@ class Arena:
             out[ask] = np.minimum(out[ask], _ray_test(self._cylinder_client, starts[ask], ends[ask]))
         return out
 
-    def lidar(self, pose: tuple[float, float, float]) -> list[float | None]:
+    def lidar(self, pose: tuple[float, float, float], noise: FloatArray | None = None) -> list[float | None]:
         """360 ranges [m] from the lidar mount, counter-clockwise from straight ahead; None
         outside range_min..range_max. The ray origin lies inside the robot's own box, which
         is not reported, so a robot never sees itself.
 
         The ranges are Bullet's (`lidar_bullet`'s, with the robot's own body out of the way),
         from `raycast`'s replay of its ray test. (The fast camera's occlusion rays stay with
-        pybullet: they are short and few, and there Bullet costs less than the replay.)"""
+        pybullet: they are short and few, and there Bullet costs less than the replay.)
+
+        noise: a range offset [m] per ray, added to the rays that returned and clamped to
+        range_min..range_max, as Gazebo's ray sensor applies its noise; rays that returned
+        nothing stay None. None leaves the ranges exact."""
         rmin, rmax = world.LIDAR_RANGE
         starts, ends = raycast.lidar_rays(pose, self._lidar_angles)
         ranges = self._lidar_fractions(starts, ends, pose[2]) * rmax
-        valid: list[bool] = ((rmin <= ranges) & (ranges < rmax - 1e-6)).tolist()
+        returned = (rmin <= ranges) & (ranges < rmax - 1e-6)
+        valid: list[bool] = returned.tolist()
+        if noise is not None:
+            ranges = np.where(returned, np.clip(ranges + noise, rmin, rmax), ranges)
         rounded: list[float] = raycast.round_ranges(ranges, 4).tolist()
         return [r if ok else None for r, ok in zip(rounded, valid, strict=True)]
 

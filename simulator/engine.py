@@ -3,7 +3,8 @@ pybullet arena, never passing through walls, obstacles or each other; wheel odom
 rules; and the sensors (lidar, camera detections). The service module only adds pacing and
 messages, so tests and benchmarks can drive this directly.
 
-Motion is a kinematic unicycle step per fixed `dt`. A step that would bring a robot's body
+Motion is a kinematic unicycle step per fixed `dt`, at the twist the wheels give under the Gazebo
+model's wheel acceleration limit (`kinematics.WheelDrive`). A step that would bring a robot's body
 closer than SKIN to anything is replaced by the first that works of: sliding along the contact
 (the component into the obstacle removed), the largest clear fraction of the step (bisection),
 turning on the spot, or staying put. Robots move in id order, each against the others'
@@ -21,7 +22,7 @@ import numpy as np
 import numpy.typing as npt
 
 from bus_schema import world
-from simulator import detection
+from simulator import detection, kinematics
 from simulator.arena import Arena
 from simulator.items import ItemEvent, ItemRules
 from simulator.kinematics import Pose, WheelOdometry, clamp_command, compose, integrate, relative
@@ -35,6 +36,7 @@ CLEARANCE_REACH = 4.0  # [m] how far min_clearance looks
 SKIN = 1e-3  # [m] bodies are kept this far apart: Bullet's box-box distance is good to ~0.5 mm
 TOUCH = 2.5e-3  # [m] a body this close to something is "in collision"
 BISECTIONS = 4  # halvings of a blocked step to creep up to the contact
+LIDAR_NOISE_STREAM = 0x5CA7  # tells the lidar noise's seed apart from other seeded streams
 
 
 @dataclass
@@ -49,8 +51,11 @@ class RobotState:
     timed_out: bool = True
     twist: tuple[float, float] = (0.0, 0.0)  # achieved body twist of the last step
     blocked: bool = False  # the last step's commanded motion was cut short
+    stalled: bool = False  # ... and not by a slide along the contact: the body fell short of its wheels
     distance: float = math.inf  # body distance to the nearest thing within CONTACT_REACH [m]
     odom_pose: Pose = (0.0, 0.0, 0.0)
+    wheels: kinematics.WheelDrive = field(default_factory=kinematics.WheelDrive)  # rim speeds under the accel limit
+    lidar_rng: np.random.Generator | None = None  # range noise; None when the lidar is noiseless
 
 
 @dataclass(frozen=True)
@@ -60,6 +65,8 @@ class SimConfig:
     with_obstacles: bool = True
     dt: float = 0.01  # physics step [sim s]
     odom_noise: float = 0.0
+    wheel_accel: float = world.DEFAULT_WHEEL_ACCELERATION  # [m/s²] at the wheel rim; 0 = unlimited
+    lidar_noise: float = world.DEFAULT_LIDAR_NOISE  # range noise standard deviation [m]; 0 = noiseless
     camera: str = "fast"  # "fast" or "render"
     render_windows: bool = True  # render mode: render only windows around items (same detections)
 
@@ -80,7 +87,10 @@ class Simulation:
         for index, rid in enumerate(self.robot_ids):
             start = world.start_pose(rid, cfg.robots)
             odom = WheelOdometry(start, cfg.odom_noise, seed=cfg.seed * 1000 + index + 1)
-            self.robots.append(RobotState(rid, index, start, start, odom))
+            # Each robot's own stream, from the mission seed: the lock step repeats it exactly.
+            rng = np.random.default_rng((cfg.seed % 2**64, index, LIDAR_NOISE_STREAM)) if cfg.lidar_noise > 0 else None
+            wheels = kinematics.WheelDrive(cfg.wheel_accel)
+            self.robots.append(RobotState(rid, index, start, start, odom, wheels=wheels, lidar_rng=rng))
             self.arena.place_robot(index, *start)
         for robot in self.robots:
             robot.distance = self.arena.contact(robot.index, CONTACT_REACH)[0]
@@ -152,7 +162,13 @@ class Simulation:
                 linear = angular = 0.0
             if self.estop:
                 linear = angular = 0.0
+            linear, angular = robot.wheels.update(linear, angular, dt)
             self._move(robot, linear, angular, dt)
+            if robot.stalled:
+                # Wheels that grip turn only as fast as the body went; a slide keeps their speed
+                # (the contact took only the motion into it), or a slide at a glancing angle would
+                # bleed it away step by step.
+                robot.wheels.hold(*robot.twist)
         self.steps += 1
         events: list[ItemEvent] = []
         self.rules_checked = self.steps % self._item_period == 0
@@ -175,11 +191,12 @@ class Simulation:
         before = robot.pose
         if linear == 0.0 and angular == 0.0:
             robot.twist = (0.0, 0.0)
-            robot.blocked = False
+            robot.blocked = robot.stalled = False
             return
         target = integrate(before, linear, angular, dt)
         ok, distance, normal = self._try(robot, target)
         chosen: Pose | None = target if ok else None
+        slid = False
         if chosen is None:
             candidates: list[Pose] = []
             if normal is not None:
@@ -194,7 +211,7 @@ class Simulation:
             for candidate in candidates:
                 ok, distance, _ = self._try(robot, candidate)
                 if ok:
-                    chosen = candidate
+                    chosen, slid = candidate, True
                     break
         if chosen is None:
             # Creep up to the contact: the largest fraction of the step that is still clear.
@@ -215,9 +232,10 @@ class Simulation:
         if chosen is None:
             self.arena.place_robot(robot.index, *before)
             robot.twist = (0.0, 0.0)
-            robot.blocked = True
+            robot.blocked = robot.stalled = True
             return
         robot.blocked = chosen is not target
+        robot.stalled = robot.blocked and not slid
         robot.distance = distance
         robot.pose = chosen
         step = relative(before, chosen)
@@ -231,7 +249,13 @@ class Simulation:
     # --- sensors and truth ----------------------------------------------------------------
 
     def scan(self, robot_id: str) -> list[float | None]:
-        return self.arena.lidar(self.robot(robot_id).pose)
+        """The robot's lidar ranges (`Arena.lidar`), with the configured Gaussian range noise: one
+        draw per ray from the robot's seeded stream, every scan, kept only on rays that returned."""
+        robot = self.robot(robot_id)
+        if robot.lidar_rng is None:
+            return self.arena.lidar(robot.pose)
+        noise = robot.lidar_rng.normal(0.0, self.config.lidar_noise, world.LIDAR_SAMPLES)
+        return self.arena.lidar(robot.pose, noise)
 
     def clearance(self, robot_id: str) -> float:
         """Body distance [m] to the nearest wall, obstacle or robot (capped at CLEARANCE_REACH)."""

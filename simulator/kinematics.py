@@ -1,5 +1,6 @@
-"""Differential-drive kinematics: command clamping, exact unicycle integration, pose algebra and
-the wheel-odometry model (exact, or with seeded multiplicative drift). Pure; no pybullet.
+"""Differential-drive kinematics: command clamping, the wheel acceleration limit, exact unicycle
+integration, pose algebra and the wheel-odometry model (exact, or with seeded multiplicative
+drift). Pure; no pybullet.
 """
 
 from __future__ import annotations
@@ -20,6 +21,58 @@ def clamp_command(linear: float, angular: float) -> tuple[float, float]:
         max(-world.MAX_LINEAR, min(world.MAX_LINEAR, linear)),
         max(-world.MAX_ANGULAR, min(world.MAX_ANGULAR, angular)),
     )
+
+
+def wheel_speeds(linear: float, angular: float) -> tuple[float, float]:
+    """Rim speeds [m/s] of the left and right wheels for a body twist (linear [m/s], angular [rad/s])."""
+    half = world.WHEEL_SEPARATION / 2
+    return linear - angular * half, linear + angular * half
+
+
+def body_twist(left: float, right: float) -> tuple[float, float]:
+    """Body twist (linear [m/s], angular [rad/s]) of the wheels' rim speeds [m/s]."""
+    return (left + right) / 2, (right - left) / world.WHEEL_SEPARATION
+
+
+@dataclass
+class WheelDrive:
+    """The wheels' rim speeds under gazebo_ros_diff_drive's acceleration limit: each update, each
+    wheel's speed moves toward the commanded one by at most `accel * dt`, so the body twist lags
+    a step in the command. The plugin applies `max_wheel_acceleration` to the rim speed (joint
+    rate times wheel radius), so accel is in m/s² at the rim; 0 means unlimited (the command is
+    reached at once). The plugin's 0.01 m/s snap to the target is left out: the limit alone.
+
+    left, right: current rim speeds [m/s]. `hold` replaces them when the body could not move as
+    they say (a step cut short by a contact, not a slide along it): wheels that grip turn only as
+    fast as the body moves.
+    """
+
+    accel: float = 0.0  # [m/s²] at the rim; 0 = unlimited
+    left: float = 0.0  # [m/s]
+    right: float = 0.0  # [m/s]
+
+    def update(self, linear: float, angular: float, dt: float) -> tuple[float, float]:
+        """Move toward the commanded body twist for dt [s]; returns the twist the wheels give."""
+        target_left, target_right = wheel_speeds(linear, angular)
+        if self.accel <= 0.0:
+            self.left, self.right = target_left, target_right
+            return linear, angular
+        step = self.accel * dt
+        self.left, self.right = _toward(self.left, target_left, step), _toward(self.right, target_right, step)
+        if self.left == target_left and self.right == target_right:
+            return linear, angular  # exactly the command, not its round trip through the wheels
+        return body_twist(self.left, self.right)
+
+    def hold(self, linear: float, angular: float) -> None:
+        """The body moved at this twist instead: the wheels turn at its speeds."""
+        self.left, self.right = wheel_speeds(linear, angular)
+
+
+def _toward(speed: float, target: float, step: float) -> float:
+    """`speed` moved toward `target` by at most `step` (landing on it exactly when within reach)."""
+    if abs(target - speed) <= step:
+        return target
+    return speed + step if target > speed else speed - step
 
 
 def integrate(pose: Pose, linear: float, angular: float, dt: float) -> Pose:

@@ -86,6 +86,8 @@ class Settings:
     await_timeout: float  # [wall s]
     dt: float = 0.01  # [sim s]
     full_frame_render: bool = False  # render mode: render whole frames, not just windows around items
+    wheel_accel: float = world.DEFAULT_WHEEL_ACCELERATION  # [m/s²] at the wheel rim; 0 = unlimited
+    lidar_noise: float = world.DEFAULT_LIDAR_NOISE  # lidar range noise standard deviation [m]; 0 = noiseless
     out: Path | None = None  # where the referee writes referee.json and truth.jsonl; None: nowhere
 
 
@@ -346,6 +348,8 @@ async def run(bus: Bus, settings: Settings, stop: asyncio.Event) -> None:
             with_obstacles=settings.obstacles,
             dt=settings.dt,
             odom_noise=settings.odom_noise,
+            wheel_accel=settings.wheel_accel,
+            lidar_noise=settings.lidar_noise,
             camera=settings.camera,
         )
     )

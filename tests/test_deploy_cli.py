@@ -12,11 +12,15 @@ from pathlib import Path
 import pytest
 from conftest import ROOT, free_port, wait_matching
 
-from bus_schema import keys
+from bus_schema import keys, world
 from bus_schema.bus import Bus
 from bus_schema.messages import EStop
-from bus_schema.world import MAP_HEIGHT, MAP_WIDTH
-from deploy import cli
+from bus_schema.world import MAP_HEIGHT, MAP_WIDTH, robot_ids
+from deploy import cli, procfile
+from deploy.outputs import build_summary
+from deploy.progress import MissionMonitor
+from deploy.runner import RunResult
+from simulator import __main__ as simulator_main
 
 
 def refused(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
@@ -54,6 +58,11 @@ class TestUpRefusals:
             (["--seed", "x"], "--seed: invalid int value"),
             (["--camera", "hd"], "--camera: invalid choice"),
             (["--odom-noise", "-0.1"], "--odom-noise: must be a finite number >= 0"),
+            (["--wheel-accel", "-1"], "--wheel-accel: must be a finite number >= 0, got -1"),
+            (["--wheel-accel", "inf"], "--wheel-accel: must be a finite number >= 0"),
+            (["--lidar-noise", "-0.01"], "--lidar-noise: must be a finite number >= 0, got -0.01"),
+            (["--lidar-noise", "nan"], "--lidar-noise: must be a finite number >= 0"),
+            (["--lidar-noise", "loud"], "--lidar-noise: must be a number, got 'loud'"),
             (["--strategy", "a b"], "--strategy: must be one word"),
             (["--port", "0"], "--port: must be 1..65535"),
             (["--port", "70000"], "--port: must be 1..65535"),
@@ -112,6 +121,7 @@ class TestUpRefusals:
             1, 300.0, 0, "max", "fast", Path("out"), 7447,
         )  # fmt: skip
         assert args.strategy == "fleet" and args.no_obstacles is False and args.odom_noise is None
+        assert args.wheel_accel is None and args.lidar_noise is None  # the simulator's own defaults
 
     def test_placeholders_carry_the_flags(self, tmp_path: Path) -> None:
         """Flags become Procfile values: obstacles flag, odometry noise for the simulator, speed."""
@@ -120,6 +130,33 @@ class TestUpRefusals:
         assert params["obstacles_flag"] == "--no-obstacles"
         assert params["sim_extra"] == "--odom-noise 0.02"
         assert (params["speed"], params["robots"], params["out"]) == ("2.5", "3", str(tmp_path))
+
+    def test_the_robots_dynamics_reach_the_simulators_command_line(self, tmp_path: Path) -> None:
+        """--wheel-accel and --lidar-noise go to the simulator's command line from the Procfile, and
+        it runs with them; left out, neither is passed and the simulator runs the Gazebo model's."""
+        argv = ["up", "--wheel-accel", "0", "--lidar-noise", "0.025", "--lockstep"]
+        args = cli.build_parser().parse_args(argv)
+        assert cli._params(args, tmp_path)["sim_extra"] == "--wheel-accel 0 --lidar-noise 0.025 --lag 0"
+        for flags, expected in (
+            (argv[1:], (0.0, 0.025)),
+            ([], (world.MAX_WHEEL_ACCELERATION, world.LIDAR_NOISE)),
+        ):
+            args = cli.build_parser().parse_args(["up", *flags])
+            specs = procfile.expand(procfile.load(args.procfile), cli._params(args, tmp_path), robot_ids(1))
+            (sim_argv,) = (spec.argv for spec in specs if spec.name == "simulator")
+            assert sim_argv[1:3] == ("-m", "simulator")
+            assert ("--wheel-accel" in sim_argv, "--lidar-noise" in sim_argv) == (bool(flags), bool(flags))
+            parser = simulator_main.build_parser()
+            settings = simulator_main.parse_settings(parser, parser.parse_args(list(sim_argv[3:])))
+            assert (settings.wheel_accel, settings.lidar_noise) == expected
+
+    def test_the_summary_records_the_dynamics_the_simulator_ran(self, tmp_path: Path) -> None:
+        """summary.json's wheel_accel and lidar_noise: the flags' values, or the simulator's defaults."""
+        result = RunResult(0, "completed", "done", {}, 0.0, 1.0)
+        for flags, expected in (([], (1.0, 0.01)), (["--wheel-accel", "0.5", "--lidar-noise", "0"], (0.5, 0.0))):
+            args = cli.build_parser().parse_args(["up", *flags])
+            summary = build_summary(args, result, MissionMonitor(10.0), [], tmp_path)
+            assert (summary["wheel_accel"], summary["lidar_noise"]) == expected
 
 
 class TestSubcommands:

@@ -1,9 +1,13 @@
-"""Emergency stop on a running mission: every robot halts within 0.1 s of sim time, stays still
-while it is engaged, and navigation and the mission resume after release.
+"""Emergency stop on a running mission: every robot halts within 0.1 s of sim time beyond the time
+its wheels need to brake, stays still while it is engaged, and navigation and the mission resume
+after release.
 
 The stop latency is measured from the simulator's own odometry twist (50 Hz): from the sim time
 the simulator received the stop at (its log line) to the first odometry sample of each robot with
-zero twist. The time the message spends on the bus is sim time too at `--speed max` (20 ms of
+zero twist. The wheels brake at the Gazebo model's limit (world.DEFAULT_WHEEL_ACCELERATION, at the
+rim), so a robot needs its fastest wheel's rim speed / 1.0 m/s² to stop: up to 0.26 s driving
+straight at full speed; that braking time, from the robot's twist when the stop arrived, is added
+to the bound. The time the message spends on the bus is sim time too at `--speed max` (20 ms of
 delivery is 0.2 s of sim time at 10x), so the latency from sending is printed, not bounded. The
 stop is sent as `auro estop` sends it (`publish_estop`), which returns the simulator's
 acknowledgement; the nav planners report ACTIVE / ESTOP for the goals it pauses.
@@ -20,18 +24,24 @@ from pathlib import Path
 import pytest
 from conftest import free_port
 
-from bus_schema import keys
+from bus_schema import keys, world
 from bus_schema.bus import Bus, Envelope
 from bus_schema.messages import EStopState, NavReason, NavState, NavStatus, Odometry, SimTruth
 from bus_schema.world import robot_ids
 from deploy.chaos import ChaosOptions, run_chaos
 from deploy.cli import publish_estop
 from deploy.progress import MissionMonitor
+from simulator.kinematics import wheel_speeds
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
 
 ROBOTS = 2
-STOP_BOUND = 0.1  # [sim s]
+STOP_BOUND = 0.1  # [sim s] beyond the wheels' braking time
+
+
+def braking_time(v: float, w: float) -> float:
+    """Sim seconds the wheels need to stop from body twist (v, w) at the default acceleration limit."""
+    return max(abs(s) for s in wheel_speeds(v, w)) / world.DEFAULT_WHEEL_ACCELERATION
 
 
 @dataclass
@@ -100,20 +110,22 @@ class TestEmergencyStop:
         resumed = {s.goal_id for s in seen.statuses if s.state is NavState.ACTIVE and s.detail.startswith("e-stop released")}
         assert resumed, "no paused goal was resumed"
 
-        latencies, from_sending = {}, {}
+        latencies, from_sending, braking = {}, {}, {}
         for robot, samples in seen.odom.items():
             after = [(t, v, w) for t, v, w in samples if t >= engaged]
             stopped = next(t for t, v, w in after if v == 0.0 and w == 0.0)
+            _, v0, w0 = [(t, v, w) for t, v, w in samples if t <= received][-1]  # the twist the stop found
+            braking[robot] = round(braking_time(v0, w0), 3)
             latencies[robot] = round(stopped - received, 3)
             from_sending[robot] = round(stopped - engaged, 3)
             held = [(t, v, w) for t, v, w in after if stopped <= t < released]
             assert all(v == 0.0 and w == 0.0 for _, v, w in held), robot
             assert any(abs(v) > 0.05 for t, v, _ in samples if t > released), f"{robot} never moved after release"
-        print(f"stop latency [sim s] after arrival: {latencies}; after sending: {from_sending}")
-        assert all(lat <= STOP_BOUND for lat in latencies.values()), latencies
+        print(f"stop latency [sim s] after arrival: {latencies}; after sending: {from_sending}; braking: {braking}")
+        assert all(latencies[robot] <= braking[robot] + STOP_BOUND for robot in latencies), (latencies, braking)
 
         # Ground truth agrees: nobody moves between the stop and the release.
-        still = [s for s in seen.truth if received + STOP_BOUND + 0.05 <= s.stamp < released]
+        still = [s for s in seen.truth if received + max(braking.values()) + STOP_BOUND + 0.05 <= s.stamp < released]
         assert len(still) >= 20
         for robot in robot_ids(ROBOTS):
             poses = [(r.x, r.y) for s in still for r in s.robots if r.robot_id == robot]

@@ -249,7 +249,9 @@ class TestNavigateToPose:
         assert reply.canceled and reply.goal_id == "far"
         final = await stack.final(robot, "far", 10)
         assert (final.state, final.reason) == (NavState.CANCELED, NavReason.CANCELED)
-        a = await stack.truth_after(final.stamp + 0.2)
+        # Stopped once the wheels have braked: at most 0.26 s from full speed at 1 m/s² (the Gazebo
+        # model's limit), after a control tick and the simulator's lag.
+        a = await stack.truth_after(final.stamp + 0.5)
         b = await stack.truth_after(a.stamp + 2.0)
         assert math.dist(stack.robot_truth(a, robot)[:2], stack.robot_truth(b, robot)[:2]) < 0.005
         assert stack.watch[robot].collisions == 0

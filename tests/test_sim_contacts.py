@@ -125,8 +125,10 @@ def scripted_run(with_obstacles: bool) -> tuple[list[object], list[list[float | 
     """Three robots for 40 s of sim time: robot1 backs into the home wall, robot2 and robot3
     turn towards each other and meet, then all drive seeded random commands that take them
     into walls, obstacles and each other. Returns per step every robot's pose, blocked flag and
-    contact distance, the clearances at 10 Hz, and the scans at 5 Hz."""
-    sim = Simulation(SimConfig(robots=3, seed=5, with_obstacles=with_obstacles))
+    contact distance, the clearances at 10 Hz, and the scans at 5 Hz. The wheels have their
+    default acceleration limit; the lidar is noiseless, as the geometry is what is compared (the
+    noise goes on after it: test_sim_dynamics)."""
+    sim = Simulation(SimConfig(robots=3, seed=5, with_obstacles=with_obstacles, lidar_noise=0.0))
     rng = random.Random(3)
     motion: list[object] = []
     scans: list[list[float | None]] = []

@@ -1,5 +1,7 @@
 """The simulation core without the bus: motion limits, collisions, odometry, lidar, and the
-pybullet world agreeing with the occupancy grid."""
+pybullet world agreeing with the occupancy grid. The robots here have the default dynamics (the
+wheel acceleration limit, the lidar noise) except where a test measures the exact geometry;
+tests/test_sim_dynamics.py tests the two themselves."""
 
 from __future__ import annotations
 
@@ -27,6 +29,21 @@ def sim1() -> Iterator[Simulation]:
 @pytest.fixture
 def sim2() -> Iterator[Simulation]:
     sim = Simulation(SimConfig(robots=2, seed=3))
+    yield sim
+    sim.close()
+
+
+@pytest.fixture
+def exact1() -> Iterator[Simulation]:
+    """One robot whose commands take effect at once and whose lidar ranges are exact."""
+    sim = Simulation(SimConfig(robots=1, seed=3, wheel_accel=0.0, lidar_noise=0.0))
+    yield sim
+    sim.close()
+
+
+@pytest.fixture
+def exact2() -> Iterator[Simulation]:
+    sim = Simulation(SimConfig(robots=2, seed=3, wheel_accel=0.0, lidar_noise=0.0))
     yield sim
     sim.close()
 
@@ -65,13 +82,19 @@ def static_penetration(pose: tuple[float, float, float], with_obstacles: bool = 
 
 
 class TestMotion:
-    def test_commands_are_clamped_to_the_robot_limits(self, sim1: Simulation) -> None:
-        """A command above 0.26 m/s and 1.82 rad/s drives at the limits."""
+    def test_commands_are_clamped_to_the_robot_limits(self, exact1: Simulation, sim1: Simulation) -> None:
+        """A command above 0.26 m/s and 1.82 rad/s drives at the limits (the distances with
+        instant wheels; with the acceleration limit, the twist it ends at)."""
+        exact1.teleport("robot1", (0.0, 0.0, 0.0))
+        drive(exact1, {"robot1": (1.0, 0.0)}, 1.0)
+        assert exact1.robots[0].pose[0] == pytest.approx(world.MAX_LINEAR, abs=1e-6)
+        drive(exact1, {"robot1": (0.0, -5.0)}, 0.5)
+        assert exact1.robots[0].pose[2] == pytest.approx(-world.MAX_ANGULAR * 0.5, abs=1e-6)
         sim1.teleport("robot1", (0.0, 0.0, 0.0))
         drive(sim1, {"robot1": (1.0, 0.0)}, 1.0)
-        assert sim1.robots[0].pose[0] == pytest.approx(world.MAX_LINEAR, abs=1e-6)
-        drive(sim1, {"robot1": (0.0, -5.0)}, 0.5)
-        assert sim1.robots[0].pose[2] == pytest.approx(-world.MAX_ANGULAR * 0.5, abs=1e-6)
+        assert sim1.robots[0].twist == pytest.approx((world.MAX_LINEAR, 0.0), abs=1e-9)
+        drive(sim1, {"robot1": (0.0, -5.0)}, 1.0)
+        assert sim1.robots[0].twist == pytest.approx((0.0, -world.MAX_ANGULAR), abs=1e-9)
 
     def test_robot_stops_when_commands_stop_arriving(self, sim1: Simulation) -> None:
         """Half a second of sim time without cmd_vel stops the robot."""
@@ -90,7 +113,9 @@ class TestMotion:
         assert [r.pose for r in sim2.robots] == before
         sim2.estop = False
         drive(sim2, {"robot1": (0.2, 0.0)}, 0.5)
-        assert sim2.robots[0].pose[0] > before[0][0] + 0.09
+        # 0.5 s at 0.2 m/s, less the 0.02 m the ramp up to it (1 m/s², 0.2 s) costs.
+        assert sim2.robots[0].pose[0] > before[0][0] + 0.075
+        assert sim2.robots[0].twist == pytest.approx((0.2, 0.0), abs=1e-9)
 
     def test_exact_odometry_composes_with_the_start_pose(self, sim1: Simulation) -> None:
         """With no noise, start ∘ odom is the map pose and odom starts at the origin."""
@@ -169,10 +194,11 @@ class TestCollisions:
 
 
 class TestLidar:
-    def test_ranges_follow_the_lds_angle_convention(self, sim1: Simulation) -> None:
-        """Index 0 looks ahead, indices grow counter-clockwise, obstacles are where the map says."""
-        sim1.teleport("robot1", (-1.0, 0.0, 0.0))
-        ranges = sim1.scan("robot1")
+    def test_ranges_follow_the_lds_angle_convention(self, exact1: Simulation) -> None:
+        """Index 0 looks ahead, indices grow counter-clockwise, obstacles are where the map says
+        (to 5 mm: the exact ranges, without the 0.01 m noise)."""
+        exact1.teleport("robot1", (-1.0, 0.0, 0.0))
+        ranges = exact1.scan("robot1")
         assert len(ranges) == world.LIDAR_SAMPLES
         lx = -1.0 + world.LIDAR_POSITION[0]
         # Left (index 90): the rotated cube at (-1, 1), its lower corner edge at |dx| + |dy| = 0.3536.
@@ -182,13 +208,13 @@ class TestLidar:
         # Ahead: nothing within 3.5 m along y = 0.
         assert ranges[0] is None
 
-    def test_lidar_sees_other_robots_but_not_items(self, sim2: Simulation) -> None:
-        """Another robot's body returns; an item straight ahead does not."""
-        sim2.teleport("robot1", (0.0, 2.0, 0.0))
-        sim2.teleport("robot2", (1.0, 2.0, 0.0))
-        item = sim2.rules.items[0]
-        sim2.arena.place_item(item.item_id, 0.5, 2.0, visible=True)
-        ranges = sim2.scan("robot1")
+    def test_lidar_sees_other_robots_but_not_items(self, exact2: Simulation) -> None:
+        """Another robot's body returns; an item straight ahead does not (exact ranges)."""
+        exact2.teleport("robot1", (0.0, 2.0, 0.0))
+        exact2.teleport("robot2", (1.0, 2.0, 0.0))
+        item = exact2.rules.items[0]
+        exact2.arena.place_item(item.item_id, 0.5, 2.0, visible=True)
+        ranges = exact2.scan("robot1")
         expected = 1.0 + world.BODY_OFFSET_X - world.BODY_SIZE[0] / 2 - world.LIDAR_POSITION[0]
         assert ranges[0] == pytest.approx(expected, abs=0.005)
 

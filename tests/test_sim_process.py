@@ -35,7 +35,7 @@ from bus_schema.messages import (
 from bus_schema.messages import (
     Clock as ClockMsg,
 )
-from simulator.__main__ import main
+from simulator.__main__ import build_parser, main, parse_settings
 
 
 def start_simulator(env: dict[str, str], *args: str) -> subprocess.Popen[bytes]:
@@ -184,6 +184,9 @@ class TestCommandLine:
             ["--camera-rate", "0"],
             ["--odom-noise", "-0.1"],
             ["--odom-noise", "0.9"],
+            ["--wheel-accel", "-1"],
+            ["--lidar-noise", "-0.01"],
+            ["--lidar-noise", "nan"],
             ["--lag", "-1"],
             ["--stall-timeout", "0"],
             ["--publish-frames"],
@@ -195,3 +198,28 @@ class TestCommandLine:
             main(argv)
         assert exc.value.code == 2
         assert "error" in capsys.readouterr().err
+
+    @pytest.mark.parametrize(
+        ("argv", "message"),
+        [
+            (["--wheel-accel", "-1"], "--wheel-accel must be >= 0 m/s² (0 = unlimited), got -1.0"),
+            (["--lidar-noise", "-0.01"], "--lidar-noise must be >= 0 m (0 = exact ranges), got -0.01"),
+            (["--lidar-noise", "inf"], "--lidar-noise must be a finite number, got inf"),
+            (["--wheel-accel", "fast"], "argument --wheel-accel: invalid float value: 'fast'"),
+        ],
+    )
+    def test_bad_dynamics_are_refused_with_their_reason(
+        self, argv: list[str], message: str, capsys: pytest.CaptureFixture[str]
+    ) -> None:
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        assert exc.value.code == 2
+        assert message in capsys.readouterr().err
+
+    def test_the_dynamics_default_to_the_gazebo_models(self) -> None:
+        """Unless told, the wheels are limited to 1.0 m/s² and the lidar has 0.01 m of noise; 0 turns either off."""
+        parser = build_parser()
+        settings = parse_settings(parser, parser.parse_args([]))
+        assert (settings.wheel_accel, settings.lidar_noise) == (1.0, 0.01)
+        settings = parse_settings(parser, parser.parse_args(["--wheel-accel", "0", "--lidar-noise", "0"]))
+        assert (settings.wheel_accel, settings.lidar_noise) == (0.0, 0.0)
