@@ -21,7 +21,7 @@ from deploy.fuzz import query_raw
 ROBOT = "robot1"
 # Sim seconds from the kidnapping (or the wrong initial pose) to a pose back within TOLERANCE:
 # lost_scans (10) refused scans at 5 Hz declare the robot lost after 2 s, and the particle filter
-# converges in 5 to 15 scans (1 to 3 s here) while the robot stands; 8 s leaves room for a
+# converges in 5 to 20 scans (1 to 4 s here) while the robot stands; 8 s leaves room for a
 # slow convergence without letting a filter that never converges pass.
 RECOVERY = 8.0
 TOLERANCE = 0.2  # [m] of the truth

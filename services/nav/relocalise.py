@@ -33,12 +33,15 @@ F64 = npt.NDArray[np.float64]
 
 @dataclass(frozen=True)
 class RelocaliserParams:
-    initial_particles: int = 20000  # spread over the free space at the start
+    # 50000 and anneal 0.8: 0 of 144 global starts (12 poses x 12 seeds, standing robots) ended in a
+    # wrong place; 20000 and 0.6 put 4 of 48 in a look-alike place (home at -3.5 seen as the far wall's
+    # 2.5, facing back) before motion could tell. The first update then costs ~0.5 s, once per loss.
+    initial_particles: int = 50000  # spread over the free space at the start
     particles: int = 2000  # kept after the first resampling
     beams: int = 60  # returns of each scan used (evenly spaced)
     hit_sigma: float = 0.05  # the hit model's std once annealed [m]
     initial_hit_sigma: float = 0.4  # the hit model's std at the first update [m]
-    anneal: float = 0.6  # the hit std shrinks by this factor per update down to hit_sigma
+    anneal: float = 0.8  # the hit std shrinks by this factor per update down to hit_sigma
     random_share: float = 0.1  # a return's likelihood floor (unmapped things) relative to a hit
     effective_beams: float = 20.0  # returns are correlated: the scan counts as this many independent ones
     clearance: float = 0.1  # particles nearer an obstacle's boundary than this are impossible [m]
