@@ -97,6 +97,16 @@ def nav_cancel(robot: str) -> str:
     return f"{_chunk(robot, 'robot')}/nav/cancel"
 
 
+def nav_through_poses(robot: str) -> str:
+    """Queryable: NavThroughPoses -> NavGoalResponse (Nav2's NavigateThroughPoses)."""
+    return f"{_chunk(robot, 'robot')}/nav/through_poses"
+
+
+def nav_result(robot: str) -> str:
+    """Queryable: NavResultRequest -> NavResultReply, the latched last status of a recent goal."""
+    return f"{_chunk(robot, 'robot')}/nav/result"
+
+
 def nav_feedback(robot: str) -> str:
     return f"{_chunk(robot, 'robot')}/nav/feedback"
 
@@ -205,7 +215,7 @@ def _validate() -> None:
     ]  # fmt: skip
     per_robot = (
         cmd_vel, odom, scan, items, camera, pose, pose_initial, pose_10hz, state, nav_goal, nav_cancel, nav_feedback, nav_status,
-        nav_plan,
+        nav_plan, nav_through_poses, nav_result,
     )  # fmt: skip
     examples.extend(fn("robot1") for fn in (*per_robot, fleet_state))
     for key in examples:

@@ -258,6 +258,33 @@ class NavFeedback(Message):
     x: Coord = Field(description="current map-frame x [m]")
     y: Coord = Field(description="current map-frame y [m]")
     yaw: Yaw
+    number_of_poses_remaining: int = Field(
+        0, ge=0, le=64,
+        description="NavigateThroughPoses: waypoints not yet reached, the final one included (0 for a NavigateToPose goal)",
+    )  # fmt: skip
+
+
+class Waypoint(Message):
+    """One pose of a NavigateThroughPoses route."""
+
+    x: Coord = Field(description="map-frame x [m]")
+    y: Coord = Field(description="map-frame y [m]")
+    yaw: Yaw | None = Field(None, description="heading [rad], checked at the final waypoint only; null = any heading")
+
+
+class NavThroughPoses(Message):
+    """A NavigateThroughPoses goal: drive through `poses` in order (Nav2's NavigateThroughPoses). The
+    intermediate ones count as passed within `xy_tolerance` whatever the heading; the last one is
+    checked as a NavGoal is. Answered with NavGoalResponse; feedback and status as for NavGoal."""
+
+    goal_id: str = Field(min_length=1, max_length=64)
+    stamp: Stamp | None = Field(None, description=_REQUEST_STAMP)
+    poses: list[Waypoint] = Field(min_length=1, max_length=64, description="the route, in driving order")
+    xy_tolerance: Finite = Field(0.25, gt=0.0, le=5.0, description="position tolerance at every waypoint [m]")
+    yaw_tolerance: Finite = Field(0.25, gt=0.0, le=7.0, description="heading tolerance at the final waypoint [rad]")
+    time_limit: Finite | None = Field(None, gt=0.0, le=3600.0, description="abort after this long [s]; null = none")
+    behaviour: str = Field("", max_length=64, description="free-form tag, e.g. ITEM, HOME, SEARCH")
+    keep_out: list[KeepOut] = Field(default_factory=list, max_length=64, description="as NavGoal's")
 
 
 class NavState(StrEnum):
@@ -286,6 +313,18 @@ class NavStatus(Message):
     state: NavState
     reason: NavReason = NavReason.NONE
     detail: str = Field("", max_length=256)
+
+
+class NavResultRequest(Message):
+    goal_id: str | None = Field(None, max_length=64, description="null: the newest goal")
+
+
+class NavResultReply(Message):
+    """The last status of a goal the navigator still remembers (the latest 32 goals)."""
+
+    goal_id: str | None = Field(description="the goal asked about, or the newest goal's id")
+    found: bool = Field(description="false: the goal is unknown or forgotten (or none was ever given)")
+    status: NavStatus | None = None
 
 
 class NavPlan(Message):

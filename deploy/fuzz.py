@@ -64,6 +64,7 @@ from bus_schema.messages import (
     NavGoalResponse,
     NavPlan,
     NavStatus,
+    NavThroughPoses,
     Odometry,
     PaceAck,
     RandomGoalRequest,
@@ -72,6 +73,7 @@ from bus_schema.messages import (
     SimTruth,
     Teleport,
     Twist,
+    Waypoint,
 )
 from bus_schema.world import DEFAULT_STRATEGY, MAX_ROBOTS, robot_ids
 from bus_schema.zconfig import DEFAULT_PORT
@@ -372,9 +374,18 @@ def _unreachable_goal(xy: tuple[float, float]) -> st.SearchStrategy[Any]:
     return valid(NavGoal, x=st.just(xy[0]), y=st.just(xy[1]), xy_tolerance=st.floats(0.01, 0.1), goal_id=_FUZZ_GOAL_ID)
 
 
+def _unreachable_route(xy: tuple[float, float]) -> st.SearchStrategy[Any]:
+    """A route with one unreachable waypoint among free ones near home: refused as a whole."""
+    bad = st.builds(Waypoint, x=st.just(xy[0]), y=st.just(xy[1]), yaw=st.none() | _COORD)
+    free = st.builds(Waypoint, x=st.floats(-3.5, -2.0), y=st.floats(-2.0, 2.0), yaw=st.none())
+    poses = st.tuples(st.lists(free, max_size=3), bad, st.lists(free, max_size=3)).map(lambda t: [*t[0], t[1], *t[2]])
+    return valid(NavThroughPoses, poses=poses, xy_tolerance=st.floats(0.01, 0.1), goal_id=_FUZZ_GOAL_ID)
+
+
 HOSTILE_OVERRIDES: dict[type[BaseModel], Callable[[], st.SearchStrategy[Any]]] = {
     # Goals no robot can reach: the planner must refuse them with a reason.
     NavGoal: lambda: _UNREACHABLE.flatmap(_unreachable_goal),
+    NavThroughPoses: lambda: _UNREACHABLE.flatmap(_unreachable_route),
     # A cancel for a goal that is not active (null would cancel the controller's goal: a legal act).
     NavCancel: lambda: valid(NavCancel, goal_id=_FUZZ_GOAL_ID),
     # InitialPose's validator takes a pose or global relocalisation, never a mix of them.

@@ -13,7 +13,8 @@ def ke(rel: str, namespace: str = keys.DEFAULT_NAMESPACE) -> zenoh.KeyExpr:
 
 
 ROBOT_KEYS = [keys.cmd_vel, keys.odom, keys.scan, keys.items, keys.camera, keys.pose, keys.state,
-              keys.nav_goal, keys.nav_cancel, keys.nav_feedback, keys.nav_status, keys.nav_plan]  # fmt: skip
+              keys.nav_goal, keys.nav_cancel, keys.nav_feedback, keys.nav_status, keys.nav_plan,
+              keys.nav_through_poses, keys.nav_result]  # fmt: skip
 GLOBAL_KEYS = [keys.CLOCK, keys.ITEM_HOLDERS, keys.ITEM_LOG, keys.ESTOP, keys.SIM_TRUTH, keys.SIM_MISSION,
                keys.SVC_ITEM_ASSESSMENT, keys.SVC_RANDOM_GOAL]  # fmt: skip
 

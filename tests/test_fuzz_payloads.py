@@ -27,6 +27,7 @@ from bus_schema.messages import (
     NavCancel,
     NavCancelResponse,
     NavGoal,
+    NavThroughPoses,
     RandomGoalRequest,
     Twist,
 )
@@ -44,6 +45,7 @@ from deploy.fuzz import (
 )
 from services.item_assessment.assess import Camera, assess
 from services.nav.costmap import Costmap
+from services.nav.navigator import GoalSpec, Navigator
 from services.random_goal.goal import RandomGoalGenerator
 
 _TYPES = sorted({t.message_type for t in targets(1)}, key=lambda t: t.__name__)
@@ -66,7 +68,8 @@ class TestStrategies:
         assert {keys.WORLD_ITEMS, keys.WORLD_COVERAGE, keys.ITEM_LOG, keys.SIM_ITEM_LOG_HISTORY} <= rels
         assert {t.rel for t in found if t.query} == {
             keys.SIM_ITEM_LOG_HISTORY, keys.SIM_TELEPORT, keys.SVC_ITEM_ASSESSMENT, keys.SVC_RANDOM_GOAL,
-            *(k(r) for r in world.robot_ids(2) for k in (keys.nav_goal, keys.nav_cancel, keys.pose_initial)),
+            *(k(r) for r in world.robot_ids(2)
+              for k in (keys.nav_goal, keys.nav_cancel, keys.nav_through_poses, keys.nav_result, keys.pose_initial)),
             *(f"{p}/param/{verb}" for verb in ("get", "set")
               for p in registry.process_names(registry.BY_KEY["{process}/param/get"].publishers, world.robot_ids(2))),
         }  # fmt: skip
@@ -94,6 +97,14 @@ class TestStrategies:
         goals = [decode(NavGoal, p) for p in draw(hostile(NavGoal), 200, seed=6)]
         assert all(not costmap.in_bounds(g.x, g.y) or not costmap.static_free_near(g.x, g.y, g.xy_tolerance) for g in goals)
         assert any(world.distance_to_static(g.x, g.y) < 0 and costmap.in_bounds(g.x, g.y) for g in goals)
+        navigator = Navigator(costmap)
+        routes = [decode(NavThroughPoses, p) for p in draw(hostile(NavThroughPoses), 100, seed=8)]
+        for r in routes:
+            *via, last = r.poses
+            spec = GoalSpec(r.goal_id, last.x, last.y, last.yaw, r.xy_tolerance, via=tuple((w.x, w.y) for w in via),
+                            through_poses=True)  # fmt: skip
+            assert navigator.refusal(spec) is not None, r
+        assert any(len(r.poses) > 1 for r in routes)
         holders = [decode(ItemHolders, p) for p in draw(hostile(ItemHolders), 100, seed=7)]
         assert any(h.robot_id not in world.robot_ids(3) for msg in holders for h in msg.data)
 

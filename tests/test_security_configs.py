@@ -220,7 +220,7 @@ class TestAccessControlRules:
         assert grants and all("*" not in k.split("/@adv/")[0] for r in grants for k in r["key_exprs"])
         rules = {r["id"]: r for r in acl["rules"]}  # type: ignore[attr-defined]
         assert set(rules["serve-nav_planner-robot1"]["key_exprs"]) == {
-            "auro/robot1/nav/goal", "auro/robot1/nav/cancel",
+            "auro/robot1/nav/goal", "auro/robot1/nav/cancel", "auro/robot1/nav/through_poses", "auro/robot1/nav/result",
             "auro/nav_planner-robot1/param/get", "auro/nav_planner-robot1/param/set",
         }  # fmt: skip
         assert policy_subjects(acl, "serve-nav_planner-robot1") == {"nav_planner-robot1"}

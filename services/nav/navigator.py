@@ -1,5 +1,5 @@
-"""The NavigateToPose behaviour as a pure state machine: goal lifecycle, replanning, path
-following, goal and progress checking, recoveries and the e-stop hold.
+"""The NavigateToPose and NavigateThroughPoses behaviour as a pure state machine: goal lifecycle,
+replanning, path following, goal and progress checking, recoveries and the e-stop hold.
 
 One `Navigator` per robot. The service feeds it goals, cancels, scans and a pose per control
 tick and publishes what `step` returns (a twist, status events, feedback, a new plan). Nav2's
@@ -9,12 +9,18 @@ a replanned path only replaces the current one when it is clearly cheaper (no fl
 between near-equal routes), a stop behind an obstacle starts recoveries after a few seconds
 rather than only after the 10 s progress window, and the goal checker keeps closing in until
 half the tolerance (or until the distance starts growing) instead of stopping at its edge.
+
+A NavigateThroughPoses goal is a GoalSpec with intermediate waypoints (`via`): the robot plans to
+one leg at a time, an intermediate waypoint counts as passed once the robot is within the xy
+tolerance of it (heading ignored, as Nav2's RemovePassedGoals), and the last one is the goal's own
+pose with the full goal check. Time limit, progress window and recoveries span the whole route.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import Enum
 
 import numpy as np
@@ -64,6 +70,15 @@ class GoalSpec:
     yaw_tolerance: float = 0.25  # [rad]
     time_limit: float | None = None  # [s]
     keep_out: tuple[tuple[float, float, float], ...] = ()  # soft keep-out discs (x, y, radius) [m]
+    via: tuple[tuple[float, float], ...] = ()  # intermediate waypoints (x, y) [m] driven through before (x, y)
+    through_poses: bool = False  # a NavigateThroughPoses goal (its feedback counts the poses remaining)
+
+    def leg(self, index: int) -> GoalSpec:
+        """The goal of leg `index`: an intermediate waypoint (any heading), or the goal itself."""
+        if index >= len(self.via):
+            return self
+        x, y = self.via[index]
+        return replace(self, x=x, y=y, yaw=None, via=())
 
 
 @dataclass(frozen=True)
@@ -82,6 +97,7 @@ class Feedback:
     navigation_time: float  # [s]
     number_of_recoveries: int
     pose: Pose2
+    poses_remaining: int = 0  # NavigateThroughPoses: waypoints not yet reached, the final one included
 
 
 @dataclass
@@ -121,6 +137,7 @@ class _Recovery:
 class _Active:
     goal: GoalSpec
     started: float
+    leg_index: int = 0  # the waypoint driven to: an index into goal.via, len(goal.via) for the goal itself
     phase: Phase = Phase.FOLLOW
     need_plan: bool = True
     force_switch: bool = True
@@ -141,6 +158,14 @@ class _Active:
     held_since: float = 0.0  # [s] when the current hold began
     held_for: float = 0.0  # [s] of sim time held so far; not counted against the time limit
 
+    @property
+    def leg(self) -> GoalSpec:
+        return self.goal.leg(self.leg_index)
+
+    @property
+    def final_leg(self) -> bool:
+        return self.leg_index >= len(self.goal.via)
+
 
 class Navigator:
     """NavigateToPose for one robot over one costmap."""
@@ -160,7 +185,15 @@ class Navigator:
     # --- goal lifecycle ----------------------------------------------------------------------
 
     def refusal(self, goal: GoalSpec) -> str | None:
-        """Why `goal` would be refused (non-finite, off the map, nothing free within its tolerance), or None."""
+        """Why `goal` would be refused (non-finite, off the map, nothing free within its tolerance), or
+        None; a route is refused at its first such waypoint."""
+        for i in range(len(goal.via) + 1):
+            reason = self._pose_refusal(goal.leg(i))
+            if reason is not None:
+                return reason if not goal.through_poses else f"waypoint {i + 1} of {len(goal.via) + 1}: {reason}"
+        return None
+
+    def _pose_refusal(self, goal: GoalSpec) -> str | None:
         if not all(math.isfinite(v) for v in (goal.x, goal.y, goal.xy_tolerance, goal.yaw_tolerance)):
             return "goal has non-finite values"
         if not self.costmap.in_bounds(goal.x, goal.y):
@@ -271,7 +304,7 @@ class Navigator:
             act.blocked_since = None
             act.need_plan = act.force_switch = True
             res.notes.append("hold released: resuming")
-        goal = act.goal
+        goal = act.leg
         if goal.time_limit is not None and now - act.started - act.held_for > goal.time_limit:
             return self._finish(res, NavState.ABORTED, NavReason.TIMED_OUT, f"not reached within {goal.time_limit:g} s")
         if pose is None or now - pose_stamp > p.pose_timeout:
@@ -292,6 +325,10 @@ class Navigator:
 
         # Goal check (stateful like Nav2's: once xy is reached only the heading is left).
         d_goal = math.hypot(goal.x - x, goal.y - y)
+        while act.phase is Phase.FOLLOW and not act.final_leg and d_goal <= goal.xy_tolerance:
+            self._next_leg(res, act)
+            goal = act.leg
+            d_goal = math.hypot(goal.x - x, goal.y - y)
         if act.phase is Phase.FOLLOW and self._xy_reached(act, x, y, d_goal):
             act.phase = Phase.ROTATE
         if act.phase is Phase.ROTATE:
@@ -320,7 +357,7 @@ class Navigator:
             self._feedback(res, now, pose)
             return res
 
-        cmd = self.follower.compute(pose, self.last_command.linear, d_goal)
+        cmd = self.follower.compute(pose, self.last_command.linear, d_goal, final=act.final_leg)
         if cmd.blocked and d_goal <= goal.xy_tolerance:
             act.phase = Phase.ROTATE
             return self._rotate_to_goal(res, act, now, pose)
@@ -340,8 +377,17 @@ class Navigator:
 
     # --- parts of the tick -----------------------------------------------------------------------
 
+    def _next_leg(self, res: StepResult, act: _Active) -> None:
+        """An intermediate waypoint is passed: plan to the next one at once."""
+        act.leg_index += 1
+        res.notes.append(f"waypoint {act.leg_index} of {len(act.goal.via) + 1} passed")
+        act.need_plan = act.force_switch = True
+        act.last_plan = -math.inf
+        act.target = None
+        act.last_goal_distance = math.inf
+
     def _xy_reached(self, act: _Active, x: float, y: float, d_goal: float) -> bool:
-        goal = act.goal
+        goal = act.leg
         if d_goal > goal.xy_tolerance:
             act.last_goal_distance = d_goal
             return False
@@ -354,7 +400,7 @@ class Navigator:
         return d_target <= precision or d_goal <= self.params.goal_precision * goal.xy_tolerance or passing
 
     def _rotate_to_goal(self, res: StepResult, act: _Active, now: float, pose: Pose2) -> StepResult:
-        goal = act.goal
+        goal = act.leg
         if goal.yaw is None:
             return self._finish(res, NavState.SUCCEEDED)
         err = abs(wrap(goal.yaw - pose[2]))
@@ -372,7 +418,7 @@ class Navigator:
 
     def _plan(self, res: StepResult, act: _Active, now: float, pose: Pose2) -> None:
         p = self.params
-        goal = act.goal
+        goal = act.leg
         act.last_plan = now
         forced = act.force_switch
         act.need_plan = act.force_switch = False
@@ -413,7 +459,7 @@ class Navigator:
         """The plan, extended by a straight final approach when it ends short of the goal, and the
         point the robot will aim for."""
         assert self.active is not None
-        goal = self.active.goal
+        goal = self.active.leg
         pts = plan.points
         target = plan.goal
         if plan.goal is not None and plan.goal != (goal.x, goal.y) and len(pts) >= 2:
@@ -464,7 +510,7 @@ class Navigator:
         if kind == "backup" and not self._backup_free(pose):
             rec.kind = "spin"
         if rec.kind == "spin":
-            toward = wrap(math.atan2(act.goal.y - pose[1], act.goal.x - pose[0]) - pose[2])
+            toward = wrap(math.atan2(act.leg.y - pose[1], act.leg.x - pose[0]) - pose[2])
             rec.direction = 1.0 if toward >= 0 else -1.0
             if not self.checker.rotation_free(pose, rec.direction * p.spin_angle):
                 rec.direction = -rec.direction
@@ -526,12 +572,17 @@ class Navigator:
         if act is None or pose is None or now - act.last_feedback < self.params.feedback_period - 1e-9:
             return
         act.last_feedback = now
+        leg = act.leg
         if len(self.follower.path):
             remaining = self.follower.remaining(pose[0], pose[1])
         else:
-            remaining = math.hypot(act.goal.x - pose[0], act.goal.y - pose[1])
+            remaining = math.hypot(leg.x - pose[0], leg.y - pose[1])
+        # The legs still ahead, straight from waypoint to waypoint (their plans are not made yet).
+        ahead = [*act.goal.via[act.leg_index :], (act.goal.x, act.goal.y)]
+        remaining += sum(math.hypot(b[0] - a[0], b[1] - a[1]) for a, b in itertools.pairwise(ahead))
         c = self.params.controller
         eta = remaining / (0.85 * c.max_linear)
         if act.goal.yaw is not None:
             eta += abs(wrap(act.goal.yaw - pose[2])) / c.rotate_angular
-        res.feedback = Feedback(act.goal.goal_id, remaining, eta, now - act.started, act.recoveries, pose)
+        poses_remaining = len(ahead) if act.goal.through_poses else 0
+        res.feedback = Feedback(act.goal.goal_id, remaining, eta, now - act.started, act.recoveries, pose, poses_remaining)

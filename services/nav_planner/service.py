@@ -1,11 +1,15 @@
-"""NavigateToPose over the bus for one robot, driving `{robot}/cmd_vel` at 20 Hz of sim time.
+"""NavigateToPose and NavigateThroughPoses over the bus for one robot, driving `{robot}/cmd_vel`
+at 20 Hz of sim time.
 
-Goal and cancel are queryables; ACTIVE / SUCCEEDED / ABORTED / CANCELED go out on
-`{robot}/nav/status`, feedback at 4 Hz on `{robot}/nav/feedback`, the followed path on
-`{robot}/nav/plan` whenever it changes. The robot's pose is composed like tf2 does it: the last
-map-frame pose (published by the pose service at the odometry rate) fixes map -> odom, and the
-newest odometry is composed onto it, so a pose service lagging a few ms costs nothing. The loop is
-a paced Clock participant, so the simulator cannot run ahead of the commands.
+Goal (one pose), through-poses goal (waypoints) and cancel are queryables; ACTIVE / SUCCEEDED /
+ABORTED / CANCELED go out on `{robot}/nav/status`, feedback at 4 Hz on `{robot}/nav/feedback`, the
+followed path on `{robot}/nav/plan` whenever it changes. The last status of each of the latest
+RESULTS_KEPT goals is kept and served on `{robot}/nav/result`, for a client that missed it.
+
+The robot's pose is composed like tf2 does it: the last map-frame pose (published by the pose
+service at the odometry rate) fixes map -> odom, and the newest odometry is composed onto it, so a
+pose service lagging a few ms costs nothing. The loop is a paced Clock participant, so the
+simulator cannot run ahead of the commands.
 
 The e-stop pauses the active goal (see `Navigator.step`): it holds while either the newest
 `estop` command or the simulator's latched `sim/estop` state says engaged, so a planner that
@@ -17,6 +21,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -35,8 +40,11 @@ from bus_schema.messages import (
     NavGoal,
     NavGoalResponse,
     NavPlan,
+    NavResultReply,
+    NavResultRequest,
     NavState,
     NavStatus,
+    NavThroughPoses,
     Odometry,
     RobotPose,
     Twist,
@@ -54,6 +62,7 @@ CONTROL_PERIOD = 1.0 / world.NAV_CONTROL_RATE  # [sim s], Nav2's 20 Hz controlle
 REQUEST_WAIT = 0.5  # [wall s] a stamped request waits at most this long for this loop to tick up to its stamp
 SCAN_MAX_AGE = 1.0  # no scan for this long (5 Hz lidar: 5 missed) and the robot is blind: stop [sim s]
 POSE_MAX_AGE = 5.0  # a map pose older than this no longer fixes map -> odom (odometry bridges the gap) [sim s]
+RESULTS_KEPT = 32  # goals whose last status `{robot}/nav/result` answers with
 
 
 @dataclass(frozen=True)
@@ -139,6 +148,7 @@ class NavPlannerService:
         self._ticked_through = -math.inf  # the clock stamp of the newest tick [s]
         self._tick_waiters: list[tuple[float, asyncio.Future[None]]] = []
         self._refused = RateLimitedLog(log)
+        self.results: OrderedDict[str, NavStatus] = OrderedDict()  # goal id -> last status, oldest goal first
 
     def _retune(self, section: BaseModel) -> None:
         """A live parameter changed (param/set): the navigator and follower read it from their next tick."""
@@ -211,21 +221,44 @@ class NavPlannerService:
                     fut.set_result(None)
 
     async def on_goal(self, goal: NavGoal) -> NavGoalResponse:
-        # The answer depends on the map alone, so it need not wait for this loop's tick at the stamp.
-        counted_from = self._counted_from(goal.stamp)
         spec = GoalSpec(
             goal.goal_id, goal.x, goal.y, goal.yaw, goal.xy_tolerance, goal.yaw_tolerance, goal.time_limit,
             tuple((k.x, k.y, k.radius) for k in goal.keep_out),
         )  # fmt: skip
+        return self._submit(spec, goal.stamp, goal.behaviour)
+
+    async def on_through_poses(self, goal: NavThroughPoses) -> NavGoalResponse:
+        """NavigateThroughPoses: the last pose is the goal, the ones before it its waypoints."""
+        last = goal.poses[-1]
+        spec = GoalSpec(
+            goal.goal_id, last.x, last.y, last.yaw, goal.xy_tolerance, goal.yaw_tolerance, goal.time_limit,
+            tuple((k.x, k.y, k.radius) for k in goal.keep_out), via=tuple((w.x, w.y) for w in goal.poses[:-1]),
+            through_poses=True,
+        )  # fmt: skip
+        return self._submit(spec, goal.stamp, goal.behaviour)
+
+    def _submit(self, spec: GoalSpec, stamp: float | None, behaviour: str) -> NavGoalResponse:
+        # The answer depends on the map alone, so it need not wait for this loop's tick at the stamp.
+        counted_from = self._counted_from(stamp)
         reason = self.nav.refusal(spec)
         if reason is not None:
-            log.warning("goal %s rejected: %s", goal.goal_id, reason)
-            return NavGoalResponse(goal_id=goal.goal_id, accepted=False, reason=reason)
+            log.warning("goal %s rejected: %s", spec.goal_id, reason)
+            return NavGoalResponse(goal_id=spec.goal_id, accepted=False, reason=reason[:256])
         self._requests.append((counted_from, spec))
-        yaw = "any" if goal.yaw is None else f"{goal.yaw:.2f}"
-        log.info("goal %s accepted: (%.2f, %.2f) yaw %s, tolerance %.2f m %s", goal.goal_id, goal.x, goal.y, yaw,
-                 goal.xy_tolerance, goal.behaviour)  # fmt: skip
-        return NavGoalResponse(goal_id=goal.goal_id, accepted=True)
+        yaw = "any" if spec.yaw is None else f"{spec.yaw:.2f}"
+        via = f" through {len(spec.via)} waypoints" if spec.via else ""
+        log.info("goal %s accepted: (%.2f, %.2f) yaw %s%s, tolerance %.2f m %s", spec.goal_id, spec.x, spec.y, yaw, via,
+                 spec.xy_tolerance, behaviour)  # fmt: skip
+        return NavGoalResponse(goal_id=spec.goal_id, accepted=True)
+
+    def on_result(self, request: NavResultRequest) -> NavResultReply:
+        """The last status of a recent goal (the newest goal's for a null id): latched, so a client
+        that restarted or missed the status learns how its goal ended."""
+        goal_id = request.goal_id
+        if goal_id is None:
+            goal_id = next(reversed(self.results), None)
+        status = None if goal_id is None else self.results.get(goal_id)
+        return NavResultReply(goal_id=goal_id, found=status is not None, status=status)
 
     def _pending_goal(self) -> str | None:
         """The goal that will be active once the queued requests take effect."""
@@ -265,12 +298,17 @@ class NavPlannerService:
 
     def _publish_statuses(self, events: list[StatusEvent]) -> None:
         for e in events:
-            self.bus.publish(
-                self._k_status,
-                NavStatus(stamp=self.clock.now, goal_id=e.goal_id, state=e.state, reason=e.reason, detail=e.detail[:256]),
-            )
+            status = NavStatus(stamp=self.clock.now, goal_id=e.goal_id, state=e.state, reason=e.reason, detail=e.detail[:256])
+            self.bus.publish(self._k_status, status)
+            self._keep_result(status)
             if e.state is not NavState.ACTIVE:
                 log.info("goal %s %s %s %s", e.goal_id, e.state.value, e.reason.value, e.detail)
+
+    def _keep_result(self, status: NavStatus) -> None:
+        """Latch `status` as its goal's last; a goal keeps its place (first status), the oldest goes first."""
+        self.results[status.goal_id] = status
+        while len(self.results) > RESULTS_KEPT:
+            self.results.popitem(last=False)
 
     def _publish(self, res: StepResult) -> None:
         now = self.clock.now
@@ -291,6 +329,7 @@ class NavPlannerService:
                     stamp=now, goal_id=fb.goal_id, distance_remaining=fb.distance_remaining,
                     estimated_time_remaining=fb.estimated_time_remaining, navigation_time=fb.navigation_time,
                     number_of_recoveries=fb.number_of_recoveries, x=x, y=y, yaw=wrap(yaw),
+                    number_of_poses_remaining=fb.poses_remaining,
                 ),
             )  # fmt: skip
 
@@ -344,6 +383,8 @@ async def run(bus: Bus, settings: NavSettings, stop: asyncio.Event) -> None:
     service.estop_states = bus.reliable(keys.SIM_ESTOP, EStopState, maxsize=64, history=1, inbox=inbox)
     bus.serve(keys.nav_goal(settings.robot), NavGoal, service.on_goal)
     bus.serve(keys.nav_cancel(settings.robot), NavCancel, service.on_cancel)
+    bus.serve(keys.nav_through_poses(settings.robot), NavThroughPoses, service.on_through_poses)
+    bus.serve(keys.nav_result(settings.robot), NavResultRequest, service.on_result)
     log.info("nav planner up for %s (obstacles %s); waiting for the clock", settings.robot, settings.with_obstacles)
     await clock.wait_started()
     async for now in clock.every(CONTROL_PERIOD):
