@@ -1,6 +1,7 @@
-"""The nav planner's section of the parameters file: navigator, path follower, planner, costmap.
+"""The nav planner's section of the parameters file: navigator, path follower, planner, costmap,
+velocity smoother and collision monitor.
 
-Navigator and path-follower values are read at each tick, so they may change while a mission
+Navigator, path-follower, smoother and collision-monitor values are read at each tick, so they may change while a mission
 runs (`auro param set nav_planner-robot1 controller.max_linear 0.2`); the planner and costmap
 are built once from theirs.
 """
@@ -13,10 +14,12 @@ import math
 from pydantic import BaseModel
 
 from bus_schema.params import apply, group, group_model, section_model, spec
+from services.nav.collision_monitor import MonitorParams
 from services.nav.controller import ControllerParams
 from services.nav.costmap import CostmapParams
 from services.nav.navigator import NavigatorParams
 from services.nav.planner import PlannerParams
+from services.nav.smoother import SmootherParams
 
 SECTION = "nav_planner"
 
@@ -82,8 +85,40 @@ Costmap = group_model("CostmapGroup", CostmapParams, {
     "self_radius": spec("m", 0.0, 0.5, "returns closer to the lidar are the robot's own body"),
 })  # fmt: skip
 
+Smoother = group_model("VelocitySmootherGroup", SmootherParams, {
+    "enabled": spec("", None, None, "smooth cmd_vel (Nav2 velocity_smoother); a stop always goes out at once", live=True),
+    "max_linear": spec("m/s", 0.0, 0.26, "|linear| bound (Nav2 max_velocity[0])", live=True),
+    "max_angular": spec("rad/s", 0.0, 1.82, "|angular| bound (Nav2 max_velocity[2])", live=True),
+    "max_linear_accel": spec("m/s^2", 0.01, 20.0, "linear acceleration bound (Nav2 max_accel[0])", live=True),
+    "max_linear_decel": spec("m/s^2", 0.01, 20.0, "linear deceleration bound, a magnitude (Nav2 max_decel[0])",
+                             live=True),
+    "max_angular_accel": spec("rad/s^2", 0.01, 50.0, "angular acceleration bound (Nav2 max_accel[2])", live=True),
+    "max_angular_decel": spec("rad/s^2", 0.01, 50.0, "angular deceleration bound, a magnitude (Nav2 max_decel[2])",
+                              live=True),
+    "max_linear_jerk": spec("m/s^3", 0.0, 1000.0, "linear jerk bound, 0 for none", live=True),
+    "max_angular_jerk": spec("rad/s^3", 0.0, 1000.0, "angular jerk bound, 0 for none", live=True),
+    "linear_deadband": spec("m/s", 0.0, 0.26, "|linear| below this is sent as 0 (Nav2 deadband_velocity[0])", live=True),
+    "angular_deadband": spec("rad/s", 0.0, 1.82, "|angular| below this is sent as 0 (Nav2 deadband_velocity[2])",
+                             live=True),
+})  # fmt: skip
+
+Monitor = group_model("CollisionMonitorGroup", MonitorParams, {
+    "enabled": spec("", None, None, "check cmd_vel against the lidar after the smoother (Nav2 collision_monitor)",
+                    live=True),
+    "stop_distance": spec("m", 0.0, 0.5, "stop zone: this far beyond the body's front and back faces", live=True),
+    "stop_margin": spec("m", 0.0, 0.3, "... and this far beside its sides; no rotation brings the body closer", live=True),
+    "stop_min_points": spec("", 1, 360, "lidar points in the stop zone that trigger it (Nav2 min_points)", live=True),
+    "slowdown_distance": spec("m", 0.0, 1.0, "slowdown zone: this far beyond the front and back faces", live=True),
+    "slowdown_margin": spec("m", 0.0, 0.5, "... and this far beside the sides", live=True),
+    "slowdown_min_points": spec("", 1, 360, "points ahead in the slowdown zone that trigger it", live=True),
+    "slowdown_ratio": spec("", 0.0, 1.0, "command scale while slowed (Nav2 slowdown_ratio)", live=True),
+    "rotation_check_time": spec("s", 0.0, 2.0, "a rotation bringing the body within stop_margin of a point within this is cut",
+                                live=True),
+})  # fmt: skip
+
 Section = section_model("NavPlannerSection", {"navigator": Navigator, "controller": Controller, "planner": Planner,
-                                              "costmap": Costmap})  # fmt: skip
+                                              "costmap": Costmap, "velocity_smoother": Smoother,
+                                              "collision_monitor": Monitor})  # fmt: skip
 
 
 def navigator_params(section: BaseModel) -> NavigatorParams:
@@ -102,3 +137,11 @@ def live_update(current: NavigatorParams, section: BaseModel) -> NavigatorParams
     new = navigator_params(section)
     controller = dataclasses.replace(new.controller, footprint_padding=current.controller.footprint_padding)
     return dataclasses.replace(new, controller=controller, planner=current.planner)
+
+
+def smoother_params(section: BaseModel) -> SmootherParams:
+    return apply(SmootherParams(), group(section, "velocity_smoother"))
+
+
+def monitor_params(section: BaseModel) -> MonitorParams:
+    return apply(MonitorParams(), group(section, "collision_monitor"))

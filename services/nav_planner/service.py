@@ -50,10 +50,12 @@ from bus_schema.messages import (
     Twist,
 )
 from bus_schema.params import ParamServer
+from services.nav.collision_monitor import CollisionMonitor, scan_points
 from services.nav.costmap import Costmap
 from services.nav.geometry import Pose2, compose, inverse, wrap
 from services.nav.navigator import GoalSpec, Navigator, StatusEvent, StepResult
 from services.nav.pose_history import PoseHistory
+from services.nav.smoother import VelocitySmoother
 from services.nav_planner import params as nav_params
 
 log = logging.getLogger("auro.nav_planner")
@@ -127,6 +129,13 @@ class NavPlannerService:
         section = settings.params.current
         costmap = nav_params.costmap_params(section)
         self.nav = Navigator(Costmap(grid, costmap), Costmap(grid, costmap), nav_params.navigator_params(section))
+        # cmd_vel goes navigator -> smoother -> collision monitor, as Nav2's controller_server ->
+        # velocity_smoother -> collision_monitor chain; the e-stop's stop bypasses both (_command).
+        self.smoother = VelocitySmoother(nav_params.smoother_params(section))
+        self.monitor = CollisionMonitor(nav_params.monitor_params(section))
+        self._scan_odom: tuple[Pose2, np.ndarray] | None = None  # newest scan's points, odom frame at its stamp
+        self._cmd_at = -math.inf  # stamp of the last cmd_vel [s]
+        self._monitor_action = "none"
         settings.params.watch(self._retune)
         self.tracker = PoseTracker()
         # Odometry, poses, scans and the e-stop are used at the 20 Hz ticks and by goal requests
@@ -154,6 +163,8 @@ class NavPlannerService:
         """A live parameter changed (param/set): the navigator and follower read it from their next tick."""
         self.nav.params = nav_params.live_update(self.nav.params, section)
         self.nav.follower.params = self.nav.params.controller
+        self.smoother.params = nav_params.smoother_params(section)
+        self.monitor.params = nav_params.monitor_params(section)
 
     # --- bus inputs -----------------------------------------------------------------------------
 
@@ -310,9 +321,37 @@ class NavPlannerService:
         while len(self.results) > RESULTS_KEPT:
             self.results.popitem(last=False)
 
+    def _robot_points(self) -> np.ndarray | None:
+        """The newest scan's points in the robot frame now [m]: moved by the odometry since the scan
+        (up to 0.2 s of driving at 5 Hz), as Nav2's collision monitor transforms its sources."""
+        if self._scan_odom is None or not self.tracker.odom.stamps:
+            return None
+        at_scan, pts = self._scan_odom
+        dx, dy, dth = compose(inverse(self.tracker.odom.poses[-1]), at_scan)
+        c, s = math.cos(dth), math.sin(dth)
+        return np.stack([dx + c * pts[:, 0] - s * pts[:, 1], dy + s * pts[:, 0] + c * pts[:, 1]], -1)
+
+    def _command(self, linear: float, angular: float, now: float) -> tuple[float, float]:
+        """The navigator's command through the smoother and the collision monitor. An engaged e-stop
+        bypasses both: its stop goes out as it is, in this tick (so does any (0, 0): see smoother)."""
+        dt = now - self._cmd_at if math.isfinite(self._cmd_at) else CONTROL_PERIOD
+        self._cmd_at = now
+        if self._estop:
+            self.smoother.reset()
+            return 0.0, 0.0
+        v, w = self.smoother.step(linear, angular, dt)
+        verdict = self.monitor.apply(v, w, self._robot_points())
+        if verdict.action.value != self._monitor_action:
+            if verdict.action.value != "none":
+                log.info("collision monitor: %s (%.2f, %.2f) -> (%.2f, %.2f)", verdict.action.value, v, w,
+                         verdict.linear, verdict.angular)  # fmt: skip
+            self._monitor_action = verdict.action.value
+        self.smoother.observe(verdict.linear, verdict.angular)
+        return verdict.linear, verdict.angular
+
     def _publish(self, res: StepResult) -> None:
         now = self.clock.now
-        self._publish_twist(res.linear, res.angular)
+        self._publish_twist(*self._command(res.linear, res.angular, now))
         self._publish_statuses(res.statuses)
         for note in res.notes:
             log.info("%s", note)
@@ -339,13 +378,18 @@ class NavPlannerService:
         scan, self._scan = self._scan, None
         if scan is None:
             return
+        n = len(scan.ranges)
+        angles = scan.angle_min + scan.angle_increment * np.arange(n, dtype=np.float64)
+        ranges = np.array([math.nan if r is None else r for r in scan.ranges], dtype=np.float64)
+        odom_at = self.tracker.odom.at(scan.stamp)
+        if odom_at is None and self.tracker.odom.stamps:
+            odom_at = self.tracker.odom.poses[-1]
+        if odom_at is not None:
+            self._scan_odom = (odom_at, scan_points(angles, ranges, scan.range_min, scan.range_max))
         pose = self.tracker.at(scan.stamp)
         if pose is None:
             return
         lidar = compose(pose, (world.LIDAR_POSITION[0], world.LIDAR_POSITION[1], 0.0))
-        n = len(scan.ranges)
-        angles = scan.angle_min + scan.angle_increment * np.arange(n, dtype=np.float64)
-        ranges = np.array([math.nan if r is None else r for r in scan.ranges], dtype=np.float64)
         self.nav.on_scan(lidar, angles, ranges, scan.range_min, scan.range_max)
 
     def tick(self, now: float) -> None:
