@@ -148,8 +148,9 @@ ENTRIES: tuple[Entry, ...] = (
           ("nav_planner",), ("operator", "tests"), reply=m.NavResultReply, callers=Callers.ANYONE),
     Entry("{robot}/nav/feedback", Kind.TOPIC, m.NavFeedback, "goal progress: distance and time remaining, recoveries",
           ("nav_planner",), ("controller",), tick_output=True),
-    Entry("{robot}/nav/status", Kind.TOPIC, m.NavStatus, "goal result: ACTIVE, SUCCEEDED, ABORTED, CANCELED with a reason",
-          ("nav_planner",), ("controller",), Delivery.MUST_ARRIVE, tick_output=True),
+    Entry("{robot}/nav/status", Kind.TOPIC, m.NavStatus,
+          "goal result: ACTIVE, SUCCEEDED, ABORTED, CANCELED with a reason; the last 16 kept for late subscribers",
+          ("nav_planner",), ("controller",), Delivery.KEPT, tick_output=True),
     Entry("{robot}/nav/plan", Kind.TOPIC, m.NavPlan, "the planned path", ("nav_planner",), ("controller", "recorder"),
           tick_output=True),
     # --- fleet strategy ----------------------------------------------------------------------

@@ -15,6 +15,7 @@ from bus_schema.messages import (
     NavResultReply,
     NavResultRequest,
     NavState,
+    NavStatus,
     NavThroughPoses,
     Waypoint,
 )
@@ -32,7 +33,8 @@ class TestThroughPosesOnTheBus:
     ) -> None:
         """Malformed requests get BAD_REQUEST and one through an obstacle a reason, the planner
         living on; a 3-waypoint route ends SUCCEEDED at its last pose with feedback counting 3, 2, 1
-        down; nav/result then answers it by id and as the newest goal, and an unknown id as not found."""
+        down; nav/result then answers it by id and as the newest goal, and an unknown id as not found;
+        a late subscriber with history gets the kept statuses."""
         stack: Stack = stack_factory(1)
         await stack.start()
         rel = keys.nav_through_poses(ROBOT)
@@ -70,4 +72,10 @@ class TestThroughPosesOnTheBus:
         unknown = await bus.query(result, NavResultRequest(goal_id="never-sent"), NavResultReply, timeout=5.0)
         assert unknown == NavResultReply(goal_id="never-sent", found=False, status=None)
         assert await query_raw(bus, result, b'{"goal_id": 7}', timeout=5.0) == "BAD_REQUEST"
+        # A subscriber that joins after the end gets the kept statuses, the route's final one among them.
+        late = bus.reliable(keys.nav_status(ROBOT), NavStatus, history=16)
+        kept: list[NavStatus] = []
+        while final not in kept:
+            kept.append((await late.recv(10.0)).msg)
+        assert [(m.goal_id, m.state) for m in kept] == [("route", NavState.ACTIVE), ("route", NavState.SUCCEEDED)]
         assert all(p.poll() is None for p in stack.procs)  # nothing crashed

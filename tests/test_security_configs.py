@@ -177,7 +177,8 @@ class TestAccessControlRules:
         assert isinstance(acl["rules"], list) and isinstance(acl["policies"], list)
         rules = {r["id"]: r for r in acl["rules"]}
         assert rules["watch"]["key_exprs"] == rules["deliver"]["key_exprs"]
-        assert rules["watch"]["key_exprs"] == ["fleet/**", "fleet/item_log/@adv/**", "fleet/sim/estop/@adv/**"]
+        assert rules["watch"]["key_exprs"] == ["fleet/**", "fleet/item_log/@adv/**", "fleet/sim/estop/@adv/**",
+                                               *(f"fleet/{r}/nav/status/@adv/**" for r in topo.robots)]  # fmt: skip
         assert set(rules["watch"]["messages"]) == {"declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"}
         assert rules["deliver"]["flows"] == ["egress"]
         held = {p["id"] for p in acl["policies"] if "viewer" in p["subjects"]}

@@ -3,8 +3,10 @@ at 20 Hz of sim time.
 
 Goal (one pose), through-poses goal (waypoints) and cancel are queryables; ACTIVE / SUCCEEDED /
 ABORTED / CANCELED go out on `{robot}/nav/status`, feedback at 4 Hz on `{robot}/nav/feedback`, the
-followed path on `{robot}/nav/plan` whenever it changes. The last status of each of the latest
-RESULTS_KEPT goals is kept and served on `{robot}/nav/result`, for a client that missed it.
+followed path on `{robot}/nav/plan` whenever it changes. Statuses are latched twice over for a
+client that missed them: the kept publisher of `{robot}/nav/status` holds the last STATUS_HISTORY
+for a late subscriber with history, and `{robot}/nav/result` answers with the last status of each
+of the latest RESULTS_KEPT goals.
 
 The robot's pose is composed like tf2 does it: the last map-frame pose (published by the pose
 service at the odometry rate) fixes map -> odom, and the newest odometry is composed onto it, so a
@@ -65,6 +67,7 @@ REQUEST_WAIT = 0.5  # [wall s] a stamped request waits at most this long for thi
 SCAN_MAX_AGE = 1.0  # no scan for this long (5 Hz lidar: 5 missed) and the robot is blind: stop [sim s]
 POSE_MAX_AGE = 5.0  # a map pose older than this no longer fixes map -> odom (odometry bridges the gap) [sim s]
 RESULTS_KEPT = 32  # goals whose last status `{robot}/nav/result` answers with
+STATUS_HISTORY = 16  # statuses the kept publisher of `{robot}/nav/status` holds for late subscribers
 
 
 @dataclass(frozen=True)
@@ -310,7 +313,7 @@ class NavPlannerService:
     def _publish_statuses(self, events: list[StatusEvent]) -> None:
         for e in events:
             status = NavStatus(stamp=self.clock.now, goal_id=e.goal_id, state=e.state, reason=e.reason, detail=e.detail[:256])
-            self.bus.publish(self._k_status, status)
+            self.bus.publish_kept(self._k_status, status, STATUS_HISTORY)
             self._keep_result(status)
             if e.state is not NavState.ACTIVE:
                 log.info("goal %s %s %s %s", e.goal_id, e.state.value, e.reason.value, e.detail)
