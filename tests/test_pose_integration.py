@@ -77,7 +77,9 @@ class TestLocalisationInTheSimulator:
             tour = [(2.0, 2.0), (2.0, -2.0), (-2.0, -2.0), (0.0, 0.0), (-2.0, 2.0), (2.0, 0.0), (-3.5, 0.0)]
             i = 0
             loop = asyncio.get_running_loop()
-            deadline = loop.time() + 55.0  # wall seconds
+            # Wall seconds: bounded, with room for the 150 s of sim time asserted below at 1.9x real
+            # time (55 s gave 163 s of sim here, and 113 s with a mission running beside the test).
+            deadline = loop.time() + 80.0
             sim_time = 0.0
             while sim_time < 300.0 and loop.time() < deadline:
                 x, y = tour[i % len(tour)]
