@@ -105,8 +105,11 @@ class TestEmergencyStop:
         # The planners say why their goals stand still: ESTOP while engaged, NONE once released.
         held = [s for s in seen.statuses if s.reason is NavReason.ESTOP]
         assert held, "no nav planner reported ESTOP"
-        # (a planner learns the release at one of its next 20 Hz ticks, hence the slack)
-        assert all(s.state is NavState.ACTIVE and received <= s.stamp <= off.stamp + 0.5 for s in held), held
+        # A planner hears the e-stop itself, as the simulator does, and may hear it before the
+        # simulator's next step (sent at 8.10 s, a planner's ESTOP status at 8.10, the simulator's
+        # log at 8.15), so the window opens when it was sent; it learns the release at one of its
+        # next 20 Hz ticks, hence the slack at the end.
+        assert all(s.state is NavState.ACTIVE and engaged <= s.stamp <= off.stamp + 0.5 for s in held), held
         resumed = {s.goal_id for s in seen.statuses if s.state is NavState.ACTIVE and s.detail.startswith("e-stop released")}
         assert resumed, "no paused goal was resumed"
 

@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 from conftest import free_port
 
-from bus_schema import keys
+from bus_schema import keys, world
 from bus_schema.bus import Bus, Envelope
 from bus_schema.messages import FsmState, SimTruth
 from deploy import procfile
@@ -28,6 +28,9 @@ pytestmark = [pytest.mark.slow, pytest.mark.faults, pytest.mark.timeout(600)]
 
 CMD_TIMEOUT = 0.5  # [sim s] the simulator's command timeout (simulator.engine)
 TRUTH_PERIOD = 0.1  # [sim s]
+# [sim s] the longest the wheels take to stop under the simulator's default acceleration limit: a
+# wheel's rim at full speed and full turn, braked at DEFAULT_WHEEL_ACCELERATION.
+BRAKING = (world.MAX_LINEAR + world.MAX_ANGULAR * world.WHEEL_SEPARATION / 2) / world.DEFAULT_WHEEL_ACCELERATION
 
 
 @dataclass
@@ -77,7 +80,8 @@ async def freeze_nav(bus: Bus, chaos: Chaos, seen: Observed) -> None:
 
 class TestDegradation:
     async def test_missing_services_fall_back_to_search_and_a_frozen_planner_stops_the_robot(self, tmp_path: Path) -> None:
-        """No assessment / random goal: waypoint search; planner frozen: robot stopped within the command timeout."""
+        """No assessment / random goal: waypoint search; planner frozen: robot stopped within the command
+        timeout and the braking the wheels' acceleration limit takes."""
         path = tmp_path / "Procfile"
         path.write_text(without("item_assessment", "random_goal") + "\n")
         seen = Observed()
@@ -94,7 +98,7 @@ class TestDegradation:
         assert any("random goal unavailable" in r for r in seen.reasons), seen.reasons
         assert seen.frozen_at is not None and seen.thawed_at is not None
         frozen, thawed = seen.frozen_at, seen.thawed_at
-        during = [p for p in seen.truth if frozen + CMD_TIMEOUT + 2 * TRUTH_PERIOD <= p[0] <= thawed]
+        during = [p for p in seen.truth if frozen + CMD_TIMEOUT + BRAKING + 2 * TRUTH_PERIOD <= p[0] <= thawed]
         assert len(during) >= 10
         assert max(math.dist(during[0][1:], p[1:]) for p in during) < 1e-6, "robot kept moving without commands"
         after = [p for p in seen.truth if p[0] > thawed]
