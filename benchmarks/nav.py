@@ -101,7 +101,7 @@ class FullRecompute(Costmap):
     def _recompute(self, changed: object = None) -> None:
         self.lethal = self.static_lethal | self.obstacles
         self.clearance = self._static_clearance if not self.obstacles.any() else self._clearance_of(self.lethal)
-        self.cost = self._costs(self.clearance, self.lethal, self._keep_out_mask)
+        self.cost = self._costs(self.clearance, self.lethal, self._keep_out_mask, self.robots)
         self.version += 1
 
 

@@ -92,7 +92,7 @@ class TestCostmap:
             lidar = (float(rng.uniform(-3.5, 2.5)), float(rng.uniform(-2.5, 2.5)), float(rng.uniform(-3.1, 3.1)))
             version = cm.version
             cm.update_scan(lidar, angles, raycast(grid, lidar, angles, blocked=blocked), 0.12, 3.5)
-            full = cm._costs(cm.clearance, cm.lethal, cm._keep_out_mask)
+            full = cm._costs(cm.clearance, cm.lethal, cm._keep_out_mask, cm.robots)
             assert np.array_equal(cm.cost, full)
             if cm.version != version:
                 assert np.array_equal(cm.clearance, Costmap(grid)._clearance_of(cm.lethal))

@@ -1,5 +1,6 @@
 """A Nav2-style 2-D costmap: static layer from the map, obstacle layer from the lidar with
-ray-traced clearing, exponential inflation, and soft keep-out discs (Nav2's keepout filter).
+ray-traced clearing, exponential inflation, soft keep-out discs (Nav2's keepout filter) and the
+other robots' layer (`robots_layer`: their footprints and the next metres of their plans).
 
 Costs follow Nav2's convention: 254 lethal, 253 inscribed (the robot's centre there would put
 its planning circle into an obstacle), 252 * exp(-k * (d - r)) decaying out to the inflation
@@ -69,6 +70,7 @@ class Costmap:
         self.cost: npt.NDArray[np.uint8] = np.zeros(self.static_lethal.shape, dtype=np.uint8)
         self.keep_out: tuple[tuple[float, float, float], ...] = ()
         self._keep_out_mask: B = np.zeros_like(self.static_lethal)
+        self.robots: npt.NDArray[np.uint8] = np.zeros(self.static_lethal.shape, dtype=np.uint8)
         self._recompute()
 
     # --- coordinates -------------------------------------------------------------------------
@@ -191,6 +193,20 @@ class Costmap:
         self._keep_out_mask = mask
         self._recompute()
 
+    def set_robots(self, layer: npt.NDArray[np.uint8]) -> None:
+        """The other robots' layer (`robots_layer.RobotsLayer.costs`: a cost per cell, never
+        lethal): a cell costs at least its value there. Collision checks (clearance) are not
+        affected. Only the cells whose layer value changed are recomputed."""
+        if np.array_equal(layer, self.robots):
+            return
+        rows, cols = np.nonzero(layer != self.robots)
+        self.robots = layer
+        w = (slice(int(rows.min()), int(rows.max()) + 1), slice(int(cols.min()), int(cols.max()) + 1))
+        cost = self.cost.copy()
+        cost[w] = self._costs(self.clearance[w], self.lethal[w], self._keep_out_mask[w], self.robots[w])
+        self.cost = cost
+        self.version += 1
+
     def clear_obstacles(self) -> None:
         """Forget the obstacle layer (Nav2's clear-costmap recovery)."""
         if self.obstacles.any():
@@ -228,7 +244,7 @@ class Costmap:
         self.lethal = self.static_lethal | self.obstacles
         self.clearance = self._static_clearance if not self.obstacles.any() else self._obstacle_clearance()
         if changed is None:
-            self.cost = self._costs(self.clearance, self.lethal, self._keep_out_mask)
+            self.cost = self._costs(self.clearance, self.lethal, self._keep_out_mask, self.robots)
         else:
             rows, cols = np.nonzero(changed)
             m = math.ceil(p.inflation_radius / self.resolution) + 2
@@ -236,16 +252,17 @@ class Costmap:
             c0, c1 = max(int(cols.min()) - m, 0), min(int(cols.max()) + m + 1, self.width)
             cost = self.cost.copy()
             w = (slice(r0, r1), slice(c0, c1))
-            cost[w] = self._costs(self.clearance[w], self.lethal[w], self._keep_out_mask[w])
+            cost[w] = self._costs(self.clearance[w], self.lethal[w], self._keep_out_mask[w], self.robots[w])
             self.cost = cost
         self.version += 1
 
-    def _costs(self, d: F64, lethal: B, keep_out: B) -> npt.NDArray[np.uint8]:
-        """Nav2's costs of cells with clearance `d` [m] (elementwise)."""
+    def _costs(self, d: F64, lethal: B, keep_out: B, robots: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint8]:
+        """Nav2's costs of cells with clearance `d` [m] (elementwise), raised to the robots layer's."""
         p = self.params
         decay = MAX_NON_LETHAL * np.exp(-p.cost_scaling_factor * np.maximum(d - p.inscribed_radius, 0.0))
         cost = np.where(d <= p.inflation_radius, decay, 0.0)
         cost = np.where(d < p.inscribed_radius, INSCRIBED, cost)
         cost = np.where(keep_out & (cost < KEEP_OUT), KEEP_OUT, cost)
+        cost = np.maximum(cost, robots)
         cost = np.where(lethal, LETHAL, cost)
         return cost.astype(np.uint8)

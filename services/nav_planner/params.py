@@ -1,9 +1,9 @@
 """The nav planner's section of the parameters file: navigator, path follower, planner, costmap,
-velocity smoother and collision monitor.
+velocity smoother, collision monitor and the other robots' costmap layer.
 
-Navigator, path-follower, smoother and collision-monitor values are read at each tick, so they may change while a mission
-runs (`auro param set nav_planner-robot1 controller.max_linear 0.2`); the planner and costmap
-are built once from theirs.
+Navigator, path-follower, smoother, collision-monitor and robots-layer values are read at each
+tick, so they may change while a mission runs (`auro param set nav_planner-robot1
+controller.max_linear 0.2`); the planner and costmap are built once from theirs.
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ from services.nav.controller import ControllerParams
 from services.nav.costmap import CostmapParams
 from services.nav.navigator import NavigatorParams
 from services.nav.planner import PlannerParams
+from services.nav.robots_layer import RobotsLayerParams
 from services.nav.smoother import SmootherParams
 
 SECTION = "nav_planner"
@@ -116,9 +117,18 @@ Monitor = group_model("CollisionMonitorGroup", MonitorParams, {
                                 live=True),
 })  # fmt: skip
 
+Robots = group_model("RobotsLayerGroup", RobotsLayerParams, {
+    "enabled": spec("", None, None, "a costmap layer of the other robots' footprints and plans, from the bus", live=True),
+    "footprint_radius": spec("m", 0.05, 1.0, "another robot's body as a disc; inflated like an obstacle", live=True),
+    "plan_horizon": spec("m", 0.0, 10.0, "the stretch of another robot's plan ahead of it that costs", live=True),
+    "plan_cost": spec("", 0, 252, "cost at that stretch's near end, falling to 0 at its far end", live=True),
+    "plan_max_offset": spec("m", 0.05, 5.0, "a plan farther than this from its robot is stale: ignored", live=True),
+    "pose_max_age": spec("s", 0.1, 60.0, "a robot whose newest pose is older than this is left out", live=True),
+})  # fmt: skip
+
 Section = section_model("NavPlannerSection", {"navigator": Navigator, "controller": Controller, "planner": Planner,
                                               "costmap": Costmap, "velocity_smoother": Smoother,
-                                              "collision_monitor": Monitor})  # fmt: skip
+                                              "collision_monitor": Monitor, "robots_layer": Robots})  # fmt: skip
 
 
 def navigator_params(section: BaseModel) -> NavigatorParams:
@@ -145,3 +155,7 @@ def smoother_params(section: BaseModel) -> SmootherParams:
 
 def monitor_params(section: BaseModel) -> MonitorParams:
     return apply(MonitorParams(), group(section, "collision_monitor"))
+
+
+def robots_layer_params(section: BaseModel) -> RobotsLayerParams:
+    return apply(RobotsLayerParams(), group(section, "robots_layer"))

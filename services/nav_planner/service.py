@@ -52,11 +52,13 @@ from bus_schema.messages import (
     Twist,
 )
 from bus_schema.params import ParamServer
+from bus_schema.stamped import StampedHistory
 from services.nav.collision_monitor import CollisionMonitor, scan_points
 from services.nav.costmap import Costmap
 from services.nav.geometry import Pose2, compose, inverse, wrap
 from services.nav.navigator import GoalSpec, Navigator, StatusEvent, StepResult
 from services.nav.pose_history import PoseHistory
+from services.nav.robots_layer import OtherRobot, RobotsLayer
 from services.nav.smoother import VelocitySmoother
 from services.nav_planner import params as nav_params
 
@@ -161,6 +163,10 @@ class NavPlannerService:
         self._tick_waiters: list[tuple[float, asyncio.Future[None]]] = []
         self._refused = RateLimitedLog(log)
         self.results: OrderedDict[str, NavStatus] = OrderedDict()  # goal id -> last status, oldest goal first
+        # The other robots' layer, from their 10 Hz poses, plans and goal statuses (set by `run`).
+        self.robots_layer = RobotsLayer(self.nav.costmap, nav_params.robots_layer_params(section))
+        self.others: tuple[StampedHistory[RobotPose], StampedHistory[NavPlan], StampedHistory[NavStatus]] | None = None
+        self._others_seen: tuple[object, ...] | None = None  # what the layer was last drawn from
 
     def _retune(self, section: BaseModel) -> None:
         """A live parameter changed (param/set): the navigator and follower read it from their next tick."""
@@ -168,6 +174,8 @@ class NavPlannerService:
         self.nav.follower.params = self.nav.params.controller
         self.smoother.params = nav_params.smoother_params(section)
         self.monitor.params = nav_params.monitor_params(section)
+        self.robots_layer.params = nav_params.robots_layer_params(section)
+        self._others_seen = None
 
     # --- bus inputs -----------------------------------------------------------------------------
 
@@ -395,10 +403,44 @@ class NavPlannerService:
         lidar = compose(pose, (world.LIDAR_POSITION[0], world.LIDAR_POSITION[1], 0.0))
         self.nav.on_scan(lidar, angles, ranges, scan.range_min, scan.range_max)
 
+    def _other_robots(self, now: float) -> list[tuple[str, RobotPose, NavPlan | None]]:
+        """The other robots at `now`: each one's newest 10 Hz pose, and its plan while the goal it
+        was made for is active. Plans and statuses are other control loops' outputs, read
+        strictly before `now` (see `bus_schema.stamped`), so the lock step stays exact."""
+        if self.others is None:
+            return []
+        poses, plans, statuses = self.others
+        max_age = self.robots_layer.params.pose_max_age
+        others: list[tuple[str, RobotPose, NavPlan | None]] = []
+        for key, pose in sorted(poses.by_key_at(now).items()):
+            name = key.split("/", 1)[0]
+            if name == self.robot or now - pose.stamp > max_age:
+                continue
+            plan = plans.at(now, keys.nav_plan(name))
+            status = statuses.at(now, keys.nav_status(name))
+            if plan is None or status is None or status.goal_id != plan.goal_id or status.state is not NavState.ACTIVE:
+                plan = None
+            others.append((name, pose, plan))
+        return others
+
+    def _update_robots_layer(self, now: float) -> None:
+        """Redraw the other robots' layer when one of them moved or its plan changed."""
+        others = self._other_robots(now) if self.robots_layer.params.enabled else []
+        seen = tuple((name, pose.x, pose.y, None if plan is None else plan.stamp) for name, pose, plan in others)
+        if seen == self._others_seen:
+            return
+        self._others_seen = seen
+        robots = [
+            OtherRobot(name, pose.x, pose.y, np.asarray(plan.points, dtype=np.float64) if plan and plan.points else None)
+            for name, pose, plan in others
+        ]
+        self.nav.costmap.set_robots(self.robots_layer.costs(robots))
+
     def tick(self, now: float) -> None:
         self._take_estop_states()
         self._take_requests(now)
         self._feed_scan()
+        self._update_robots_layer(now)
         pose, stamp = self.tracker.pose(now)
         # Without fresh scans the costmap and collision check are stale: hold the goal and stop
         # the robot the way the e-stop does, and say so (the e-stop's own notes would mislead).
@@ -428,6 +470,11 @@ async def run(bus: Bus, settings: NavSettings, stop: asyncio.Event) -> None:
     bus.latest(keys.scan(settings.robot), LaserScan, inbox=inbox).on_update.append(service.on_scan)
     bus.latest(keys.ESTOP, EStop, inbox=inbox).on_update.append(service.on_estop)
     service.estop_states = bus.reliable(keys.SIM_ESTOP, EStopState, maxsize=64, history=1, inbox=inbox)
+    service.others = (
+        StampedHistory(bus.latest(keys.ALL_POSES_10HZ, RobotPose, inbox=inbox)),
+        StampedHistory(bus.latest(keys.ALL_PLANS, NavPlan, inbox=inbox), strict=True),
+        StampedHistory(bus.latest(keys.ALL_NAV_STATUS, NavStatus, inbox=inbox), strict=True),
+    )
     bus.serve(keys.nav_goal(settings.robot), NavGoal, service.on_goal)
     bus.serve(keys.nav_cancel(settings.robot), NavCancel, service.on_cancel)
     bus.serve(keys.nav_through_poses(settings.robot), NavThroughPoses, service.on_through_poses)
