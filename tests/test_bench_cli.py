@@ -112,6 +112,22 @@ class TestPlan:
         out, err = capsys.readouterr()
         assert out.count("deploy.cli up") == 8 and "[100, 101]" in out
         assert "ground truth" in err
+        assert "--lockstep" not in out
+
+    def test_lockstep_runs_every_mission_in_the_lock_step(self, capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+        """--lockstep passes `--lockstep` to every mission; a run made without it is not reused for it."""
+        argv = ["bench", "mission", "--robots", "1,2", "--runs", "2", "--lockstep", "--dry-run", "--out", str(tmp_path)]
+        assert cli.main(argv) == 0
+        out = capsys.readouterr().out
+        assert out.count("deploy.cli up") == 4 and out.count("--lockstep") == 4 and "in lock step" in out
+        spec = mission.plan(["seed"], [1], [1], 30.0, tmp_path, lockstep=True)[0]
+        spec = MissionSpec(spec.name, tmp_path, 1, 1, 30.0, "seed", extra=spec.extra)
+        here = {"revision": "abc1234", "dirty": False}
+        summary = {"exit_code": 0, "robots": 1, "seed": 1, "duration": 30.0, "strategy": "seed", "speed": "max", "camera": "fast",
+                   "git": here}  # fmt: skip
+        for lockstep, reused in ((True, True), (False, False)):
+            (tmp_path / "summary.json").write_text(json.dumps(summary | {"lockstep": lockstep}), encoding="utf-8")
+            assert mission.reusable(spec, here) is reused
 
     def test_resume_reuses_only_matching_completed_runs(self, tmp_path: Path) -> None:
         """A completed run of the same configuration and revision is reusable; a failed or

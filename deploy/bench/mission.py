@@ -54,11 +54,14 @@ def plan(
     *,
     speed: str = "max",
     camera: str = "fast",
+    lockstep: bool = False,
 ) -> list[MissionSpec]:
     """Every configuration's missions, the slowest first (more robots) so parallel jobs finish
-    together; each under OUT/runs/<strategy>-r<N>-s<seed>/."""
+    together; each under OUT/runs/<strategy>-r<N>-s<seed>/. With `lockstep`, every mission runs
+    `auro up --lockstep`: exact and repeatable, whatever the machine's load."""
+    extra = ("--lockstep",) if lockstep else ()
     return [
-        MissionSpec(run_name(s, n, seed), out / "runs" / run_name(s, n, seed), n, seed, duration, s, speed, camera)
+        MissionSpec(run_name(s, n, seed), out / "runs" / run_name(s, n, seed), n, seed, duration, s, speed, camera, extra)
         for n in sorted(robots, reverse=True)
         for seed in seeds
         for s in strategies
@@ -87,6 +90,7 @@ def reusable(spec: MissionSpec, git: dict[str, Any]) -> bool:
         and s.get("strategy") == spec.strategy
         and s.get("speed") == spec.speed
         and s.get("camera") == spec.camera
+        and bool(s.get("lockstep")) == ("--lockstep" in spec.extra)
     )
 
 
@@ -105,6 +109,8 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument("--jobs", type=a.count(1, 64), default=1, help="missions at once (default %(default)s)")
     p.add_argument("--speed", type=a.speed, default="max", help="target real-time factor, or max (default %(default)s)")
     p.add_argument("--camera", choices=a.CAMERAS, default="fast", help="camera mode (default %(default)s)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="run every mission in the exact lock step (auro up --lockstep): the same scores on a busy machine")
     p.add_argument("--out", type=Path, default=Path("out/bench"), help="output folder (default %(default)s)")
     p.add_argument("--resume", action="store_true", help="keep completed runs of the same configuration found in OUT/runs")
     p.add_argument("--dry-run", action="store_true", help="print the missions that would run, run nothing")
@@ -151,14 +157,16 @@ def summarise(out: Path, specs: Sequence[MissionSpec], duration: float | None) -
 def cmd_mission(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     seeds = _check(args, parser)
     out = args.out.expanduser().resolve()
-    specs = plan(args.strategy, args.robots, seeds, args.duration, out, speed=args.speed, camera=args.camera)
+    specs = plan(args.strategy, args.robots, seeds, args.duration, out, speed=args.speed, camera=args.camera,
+                 lockstep=args.lockstep)  # fmt: skip
     if ORACLE in args.strategy:
         print("WARNING: strategy 'oracle' reads ground truth (sim/truth): a benchmark bound, not robot logic", file=sys.stderr)
     git = git_state()
     todo = [s for s in specs if not (args.resume and reusable(s, git))]
     print(
         f"bench mission: {len(specs)} mission(s) = {len(args.strategy)} strategy(ies) x {len(args.robots)} fleet size(s) x "
-        f"{len(seeds)} seed(s) {seeds}, {args.duration:g} sim s each, {args.jobs} at once -> {out}"
+        f"{len(seeds)} seed(s) {seeds}, {args.duration:g} sim s each{' in lock step' if args.lockstep else ''}, "
+        f"{args.jobs} at once -> {out}"
         + (f"; {len(specs) - len(todo)} reused" if len(todo) < len(specs) else "")
     )
     if args.resume and git.get("dirty") is not False:
@@ -184,6 +192,7 @@ def cmd_mission(args: argparse.Namespace, parser: argparse.ArgumentParser) -> in
         "jobs": args.jobs,
         "speed": args.speed,
         "camera": args.camera,
+        "lockstep": args.lockstep,
         "wall_seconds": round(wall, 1),
         "missions_run": len(todo),
         "failed": [o.spec.name for o in outcomes if not o.ok],
