@@ -107,6 +107,31 @@ def nav_result(robot: str) -> str:
     return f"{_chunk(robot, 'robot')}/nav/result"
 
 
+def nav_spin(robot: str) -> str:
+    """Queryable: NavSpin -> NavGoalResponse, the Spin behaviour as a goal."""
+    return f"{_chunk(robot, 'robot')}/nav/behaviour/spin"
+
+
+def nav_backup(robot: str) -> str:
+    """Queryable: NavBackUp -> NavGoalResponse, the BackUp behaviour as a goal."""
+    return f"{_chunk(robot, 'robot')}/nav/behaviour/backup"
+
+
+def nav_drive_on_heading(robot: str) -> str:
+    """Queryable: NavDriveOnHeading -> NavGoalResponse, the DriveOnHeading behaviour as a goal."""
+    return f"{_chunk(robot, 'robot')}/nav/behaviour/drive_on_heading"
+
+
+def nav_wait(robot: str) -> str:
+    """Queryable: NavWait -> NavGoalResponse, the Wait behaviour as a goal."""
+    return f"{_chunk(robot, 'robot')}/nav/behaviour/wait"
+
+
+def nav_clear_costmap(robot: str) -> str:
+    """Queryable: NavClearCostmap -> NavGoalResponse, the ClearCostmap behaviour as a goal."""
+    return f"{_chunk(robot, 'robot')}/nav/behaviour/clear_costmap"
+
+
 def nav_feedback(robot: str) -> str:
     return f"{_chunk(robot, 'robot')}/nav/feedback"
 
@@ -215,7 +240,7 @@ def _validate() -> None:
     ]  # fmt: skip
     per_robot = (
         cmd_vel, odom, scan, items, camera, pose, pose_initial, pose_10hz, state, nav_goal, nav_cancel, nav_feedback, nav_status,
-        nav_plan, nav_through_poses, nav_result,
+        nav_plan, nav_through_poses, nav_result, nav_spin, nav_backup, nav_drive_on_heading, nav_wait, nav_clear_costmap,
     )  # fmt: skip
     examples.extend(fn("robot1") for fn in (*per_robot, fleet_state))
     for key in examples:

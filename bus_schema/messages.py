@@ -327,6 +327,44 @@ class NavResultReply(Message):
     status: NavStatus | None = None
 
 
+class NavBehaviourRequest(Message):
+    """A behaviour of the nav planner run as a goal of its own (Nav2's behavior_server actions),
+    answered with NavGoalResponse; status on `{robot}/nav/status` and `{robot}/nav/result`. One runs
+    at a time: refused while a navigation goal is active, it preempts an earlier behaviour goal."""
+
+    goal_id: str = Field(min_length=1, max_length=64)
+    stamp: Stamp | None = Field(None, description=_REQUEST_STAMP)
+
+
+class NavSpin(NavBehaviourRequest):
+    """Rotate in place by `angle` (Nav2's Spin: target_yaw, time_allowance); FAILS when the sweep is blocked."""
+
+    angle: Finite = Field(1.57, ge=-12.56, le=12.56, description="counter-clockwise positive [rad], up to two turns")
+    time_allowance: Finite = Field(10.0, gt=0.0, le=600.0, description="fail when not done within this [s]")
+
+
+class NavBackUp(NavBehaviourRequest):
+    """Drive straight back (Nav2's BackUp); FAILS when the stretch behind the body is blocked."""
+
+    distance: Finite = Field(0.15, gt=0.0, le=5.0, description="[m]")
+    speed: Finite = Field(0.025, gt=0.0, le=0.26, description="[m/s]")
+    time_allowance: Finite = Field(10.0, gt=0.0, le=600.0, description="fail when not done within this [s]")
+
+
+class NavDriveOnHeading(NavBackUp):
+    """Drive straight ahead (Nav2's DriveOnHeading); FAILS when the stretch ahead of the body is blocked."""
+
+
+class NavWait(NavBehaviourRequest):
+    """Stand still (Nav2's Wait)."""
+
+    duration: Finite = Field(1.0, ge=0.0, le=600.0, description="[s]")
+
+
+class NavClearCostmap(NavBehaviourRequest):
+    """Forget the costmap's obstacle layer (Nav2's ClearEntireCostmap); succeeds at the next tick."""
+
+
 class NavPlan(Message):
     stamp: Stamp
     goal_id: str

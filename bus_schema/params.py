@@ -34,6 +34,7 @@ T = TypeVar("T")
 # Strict: a float takes an int (1 for 1.0), nothing else converts ("0.5", true for 1, 1.0 for an int).
 SECTION_CONFIG = ConfigDict(strict=True, extra="forbid", frozen=True)
 MAX_FILE_BYTES = 1_000_000
+STR_MAX = 256  # longest str parameter (ParamInfo.value)
 
 
 class ParamsError(ValueError):
@@ -71,10 +72,12 @@ def group_model(name: str, dc: type[Any], specs: Mapping[str, Spec]) -> type[Bas
         else:
             raise KeyError(f"{dc.__name__}.{field_name} has no default")
         typ = hints[field_name]
-        if typ not in (float, int, bool):
-            raise TypeError(f"{dc.__name__}.{field_name}: only float, int and bool parameters, not {typ}")
+        if typ not in (float, int, bool, str):
+            raise TypeError(f"{dc.__name__}.{field_name}: only float, int, bool and str parameters, not {typ}")
         extra: dict[str, Any] = {"unit": s.unit, "live": s.live}
         constraints: dict[str, Any] = {} if typ is bool else {"ge": s.ge, "le": s.le}
+        if typ is str:  # a name or a short description (a behaviour tree): ParamInfo's value holds 256 characters
+            constraints = {"max_length": STR_MAX}
         if typ is float:
             constraints["allow_inf_nan"] = False
         fields[field_name] = (typ, Field(default, description=s.description, json_schema_extra=extra, **constraints))
@@ -131,6 +134,8 @@ def _scalar(value: object) -> str:
 def _range(p: ParamInfo) -> str:
     if isinstance(p.value, bool):
         return "true|false"
+    if isinstance(p.value, str):
+        return "text"
     lo = "" if p.minimum is None else f"{p.minimum:g}"
     hi = "" if p.maximum is None else f"{p.maximum:g}"
     return f"{lo}..{hi}"

@@ -58,11 +58,14 @@ from bus_schema.messages import (
     ItemLogHistoryRequest,
     LaserScan,
     MissionInfo,
+    NavBackUp,
     NavCancel,
+    NavDriveOnHeading,
     NavFeedback,
     NavGoal,
     NavGoalResponse,
     NavPlan,
+    NavSpin,
     NavStatus,
     NavThroughPoses,
     Odometry,
@@ -386,6 +389,10 @@ HOSTILE_OVERRIDES: dict[type[BaseModel], Callable[[], st.SearchStrategy[Any]]] =
     # Goals no robot can reach: the planner must refuse them with a reason.
     NavGoal: lambda: _UNREACHABLE.flatmap(_unreachable_goal),
     NavThroughPoses: lambda: _UNREACHABLE.flatmap(_unreachable_route),
+    # Motions the planner must refuse with a reason: a time allowance below the shortest it takes.
+    NavSpin: lambda: valid(NavSpin, time_allowance=st.floats(0.001, 0.09), goal_id=_FUZZ_GOAL_ID),
+    NavBackUp: lambda: valid(NavBackUp, time_allowance=st.floats(0.001, 0.09), goal_id=_FUZZ_GOAL_ID),
+    NavDriveOnHeading: lambda: valid(NavDriveOnHeading, time_allowance=st.floats(0.001, 0.09), goal_id=_FUZZ_GOAL_ID),
     # A cancel for a goal that is not active (null would cancel the controller's goal: a legal act).
     NavCancel: lambda: valid(NavCancel, goal_id=_FUZZ_GOAL_ID),
     # InitialPose's validator takes a pose or global relocalisation, never a mix of them.

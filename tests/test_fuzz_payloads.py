@@ -69,7 +69,8 @@ class TestStrategies:
         assert {t.rel for t in found if t.query} == {
             keys.SIM_ITEM_LOG_HISTORY, keys.SIM_TELEPORT, keys.SVC_ITEM_ASSESSMENT, keys.SVC_RANDOM_GOAL,
             *(k(r) for r in world.robot_ids(2)
-              for k in (keys.nav_goal, keys.nav_cancel, keys.nav_through_poses, keys.nav_result, keys.pose_initial)),
+              for k in (keys.nav_goal, keys.nav_cancel, keys.nav_through_poses, keys.nav_result, keys.pose_initial,
+                        keys.nav_spin, keys.nav_backup, keys.nav_drive_on_heading, keys.nav_wait, keys.nav_clear_costmap)),
             *(f"{p}/param/{verb}" for verb in ("get", "set")
               for p in registry.process_names(registry.BY_KEY["{process}/param/get"].publishers, world.robot_ids(2))),
         }  # fmt: skip

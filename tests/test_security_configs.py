@@ -222,6 +222,7 @@ class TestAccessControlRules:
         rules = {r["id"]: r for r in acl["rules"]}  # type: ignore[attr-defined]
         assert set(rules["serve-nav_planner-robot1"]["key_exprs"]) == {
             "auro/robot1/nav/goal", "auro/robot1/nav/cancel", "auro/robot1/nav/through_poses", "auro/robot1/nav/result",
+            *(f"auro/robot1/nav/behaviour/{b}" for b in ("spin", "backup", "drive_on_heading", "wait", "clear_costmap")),
             "auro/nav_planner-robot1/param/get", "auro/nav_planner-robot1/param/set",
         }  # fmt: skip
         assert policy_subjects(acl, "serve-nav_planner-robot1") == {"nav_planner-robot1"}

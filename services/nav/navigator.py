@@ -1,33 +1,46 @@
-"""The NavigateToPose and NavigateThroughPoses behaviour as a pure state machine: goal lifecycle,
-replanning, path following, goal and progress checking, recoveries and the e-stop hold.
+"""The NavigateToPose and NavigateThroughPoses behaviour, and the nav planner's own behaviours run
+as goals, as a pure state machine: goal lifecycle, replanning, path following, goal and progress
+checking, recoveries and the e-stop hold.
 
 One `Navigator` per robot. The service feeds it goals, cancels, scans and a pose per control
-tick and publishes what `step` returns (a twist, status events, feedback, a new plan). Nav2's
-behaviour tree (NavigateRecovery: compute path at 1 Hz, follow, on failure clear costmaps /
-spin / wait / back up, at most N retries) is flattened into this class, with three changes:
-a replanned path only replaces the current one when it is clearly cheaper (no flip-flopping
-between near-equal routes), a stop behind an obstacle starts recoveries after a few seconds
-rather than only after the 10 s progress window, and the goal checker keeps closing in until
-half the tolerance (or until the distance starts growing) instead of stopping at its edge.
+tick and publishes what `step` returns (a twist, status events, feedback, a new plan). A goal runs
+a behaviour tree (services/nav/tree.py, chosen by the goal's `behaviour` tag; by default Nav2's
+NavigateRecovery: compute path at 1 Hz and follow it, on failure clear the costmap / spin / wait /
+back up in turn, at most N retries). Its `navigate` leaf is this class's planning, following and
+goal checking, with four extras: a replanned path only replaces the current one when it is clearly
+cheaper (no flip-flopping between near-equal routes), a stop behind an obstacle fails the leaf
+(starting a recovery) after a few seconds rather than only after the 10 s progress window, a robot
+wedged with no room to turn backs out at once, and the goal checker keeps closing in until half
+the tolerance (or until the distance starts growing) instead of stopping at its edge.
 
 A NavigateThroughPoses goal is a GoalSpec with intermediate waypoints (`via`): the robot plans to
 one leg at a time, an intermediate waypoint counts as passed once the robot is within the xy
 tolerance of it (heading ignored, as Nav2's RemovePassedGoals), and the last one is the goal's own
 pose with the full goal check. Time limit, progress window and recoveries span the whole route.
+
+A behaviour goal (`accept_behaviour`: spin, back up, drive on heading, wait, clear the costmap, as
+Nav2's behavior_server actions) runs one behaviour of services/nav/behaviours.py on its own: one
+at a time, refused while a navigation goal is active, preempting an earlier behaviour goal, and
+preempted by a navigation goal; the e-stop aborts it.
 """
 
 from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from enum import Enum
 
 import numpy as np
 import numpy.typing as npt
+import py_trees
+from py_trees.common import Status as TreeStatus
 
 from bus_schema.messages import NavReason, NavState
-from services.nav.controller import CollisionChecker, Command, ControllerParams, PathFollower, arc, rotate_command
+from services.nav import behaviours as bh
+from services.nav import tree as bt
+from services.nav.controller import CollisionChecker, Command, ControllerParams, PathFollower, rotate_command
 from services.nav.costmap import Costmap
 from services.nav.geometry import Pose2, wrap
 from services.nav.planner import Plan, Planner, PlannerParams, PlanStatus
@@ -46,13 +59,21 @@ class NavigatorParams:
     progress_distance: float = 0.5  # [m] ...
     progress_time: float = 10.0  # ... within [s] (Nav2 SimpleProgressChecker)
     blocked_recovery_time: float = 3.0  # stopped by an imminent collision this long starts a recovery [s]
-    max_recoveries: int = 6  # Nav2's NavigateRecovery number_of_retries
+    max_recoveries: int = 6  # Nav2's NavigateRecovery number_of_retries (a tree's recovery node without its own)
     pose_timeout: float = 0.5  # pose older than this stops the robot [s]
     no_pose_abort: float = 5.0  # ... and aborts the goal after this long [s]
-    backup_distance: float = 0.15  # [m]
-    backup_speed: float = 0.1  # [m/s]
-    spin_angle: float = math.pi / 2  # [rad]
-    wait_time: float = 2.0  # [s]
+    # The tree's behaviours, Nav2's default tree's values (BackUp 0.30 m at 0.05 m/s, Spin 1.57 rad, Wait 5 s)
+    # and nav2_behaviors' defaults (DriveOnHeading 0.15 m at 0.025 m/s, a time allowance of 10 s).
+    backup_distance: float = 0.30  # [m]
+    backup_speed: float = 0.05  # [m/s]
+    spin_angle: float = 1.57  # [rad]
+    wait_time: float = 5.0  # [s]
+    drive_on_heading_distance: float = 0.15  # [m]
+    drive_on_heading_speed: float = 0.025  # [m/s]
+    time_allowance: float = 10.0  # a spin, back-up or drive-on-heading not done within this fails [s]
+    backout_distance: float = 0.15  # wedged with no room to turn: back out this far at once [m] ...
+    backout_speed: float = 0.1  # ... at this speed [m/s]
+    trees: bt.TreeParams = field(default_factory=bt.TreeParams)
     feedback_period: float = 0.25  # [s]
     goal_precision: float = 0.5  # keep closing in until this share of the xy tolerance
     min_precision: float = 0.02  # [m]
@@ -72,6 +93,7 @@ class GoalSpec:
     keep_out: tuple[tuple[float, float, float], ...] = ()  # soft keep-out discs (x, y, radius) [m]
     via: tuple[tuple[float, float], ...] = ()  # intermediate waypoints (x, y) [m] driven through before (x, y)
     through_poses: bool = False  # a NavigateThroughPoses goal (its feedback counts the poses remaining)
+    behaviour: str = ""  # NavGoal.behaviour: chooses the goal's behaviour tree
 
     def leg(self, index: int) -> GoalSpec:
         """The goal of leg `index`: an intermediate waypoint (any heading), or the goal itself."""
@@ -113,7 +135,6 @@ class StepResult:
 class Phase(Enum):
     FOLLOW = "FOLLOW"
     ROTATE = "ROTATE"  # xy reached, turning to the goal heading
-    RECOVER = "RECOVER"
 
 
 _PLAN_REASONS = {
@@ -122,15 +143,28 @@ _PLAN_REASONS = {
     PlanStatus.NO_VALID_PATH: NavReason.NO_VALID_PATH,
     PlanStatus.OUT_OF_MAP: NavReason.NO_VALID_PATH,
 }
-_RECOVERIES = ("clear", "backup", "spin", "wait")
+BEHAVIOURS = ("spin", "backup", "drive_on_heading", "wait", "clear_costmap")
+
+
+@dataclass(frozen=True)
+class BehaviourGoal:
+    """A behaviour run as a goal of its own (Nav2's behavior_server actions); `values` are its
+    parameters (the navigator's for those left out)."""
+
+    goal_id: str
+    kind: str  # one of BEHAVIOURS
+    values: tuple[tuple[str, float], ...] = ()
+
+
+class _GoalEnded(Exception):
+    """Raised inside the tree's tick when a leaf ended the goal (reached, or a permanent failure)."""
 
 
 @dataclass
-class _Recovery:
-    kind: str
-    started: float  # [s]
-    origin: Pose2
-    direction: float = 1.0
+class _Task:
+    goal: BehaviourGoal
+    behaviour: bh.Behaviour
+    started: bool = False
 
 
 @dataclass
@@ -146,8 +180,11 @@ class _Active:
     target: tuple[float, float] | None = None
     checkpoint: tuple[float, float] | None = None
     checkpoint_time: float = 0.0
-    recoveries: int = 0
-    recovery: _Recovery | None = None
+    recoveries: int = 0  # recoveries started (the tree's and the back-outs), for the feedback
+    failure: str = ""  # why the last leaf failed
+    tree: py_trees.behaviour.Behaviour | None = None
+    tree_name: str = ""
+    backout: bh.BackUp | None = None  # backing out with no room to turn
     blocked_since: float | None = None
     stale_since: float | None = None
     last_goal_distance: float = math.inf
@@ -180,7 +217,24 @@ class Navigator:
         self.static_checker = CollisionChecker(self.static_planner.costmap, self.params.controller.footprint_padding)
         self.follower = PathFollower(self.checker, self.params.controller)
         self.active: _Active | None = None
+        self.task: _Task | None = None  # a behaviour goal
         self.last_command = Command(0.0, 0.0)
+        # The tick's inputs and output for the tree's leaves (set by `step` before each tick).
+        self._now = 0.0
+        self._pose: Pose2 = (0.0, 0.0, 0.0)
+        self._res = StepResult()
+        self._recovery_label = "recovery"
+
+    @property
+    def context(self) -> bh.Context:
+        return bh.Context(self.costmap, self.checker, self.params.controller)
+
+    @property
+    def active_id(self) -> str | None:
+        """The id of the goal running: a navigation goal's or a behaviour goal's."""
+        if self.active is not None:
+            return self.active.goal.goal_id
+        return None if self.task is None else self.task.goal.goal_id
 
     # --- goal lifecycle ----------------------------------------------------------------------
 
@@ -210,23 +264,57 @@ class Navigator:
         refusal = self.refusal(goal)
         if refusal is not None:
             return False, refusal, []
-        events: list[StatusEvent] = []
-        if self.active is not None:
-            old = self.active.goal.goal_id
-            events.append(StatusEvent(old, NavState.CANCELED, NavReason.PREEMPTED, f"preempted by {goal.goal_id}"))
-        self.active = _Active(goal=goal, started=now, checkpoint_time=now)
+        events = self._preempt(goal.goal_id)
+        self.active = act = _Active(goal=goal, started=now, checkpoint_time=now)
+        act.tree_name, description = bt.choose(self.params.trees, goal.behaviour)
+        act.tree = bt.build(description, self._leaf, self.params.max_recoveries, self._on_recovery)
         self.follower.set_path(np.zeros((0, 2)))
         self._set_keep_out(goal.keep_out)
         events.append(StatusEvent(goal.goal_id, NavState.ACTIVE))
         return True, "", events
 
+    def _preempt(self, by: str) -> list[StatusEvent]:
+        """End whatever goal runs (navigation or behaviour): CANCELED / PREEMPTED by goal `by`."""
+        old = self.active_id
+        if old is None:
+            return []
+        self._clear()
+        return [StatusEvent(old, NavState.CANCELED, NavReason.PREEMPTED, f"preempted by {by}")]
+
+    def behaviour_refusal(self, goal: BehaviourGoal) -> str | None:
+        """Why a behaviour goal would be refused: a navigation goal is active, or the behaviour or a
+        value is unknown or out of range (the ranges of a tree's leaves); None when it would run."""
+        if self.active is not None:
+            return f"navigation goal {self.active.goal.goal_id} is active: behaviours run only between goals (cancel it first)"
+        try:
+            bt.validate({goal.kind: dict(goal.values)} if goal.kind in BEHAVIOURS else goal.kind, "request")
+        except bt.TreeError as exc:
+            msg = str(exc)
+            if "needs a 'navigate' leaf" not in msg:
+                return msg
+        if goal.kind not in BEHAVIOURS:
+            return f"unknown behaviour {goal.kind!r}; known: {', '.join(BEHAVIOURS)}"
+        return None
+
+    def accept_behaviour(self, goal: BehaviourGoal, now: float) -> tuple[bool, str, list[StatusEvent]]:
+        """Run a behaviour as a goal of its own (preempting an earlier behaviour goal); refused
+        while a navigation goal is active (Nav2's behaviour server runs one at a time beside it)."""
+        refusal = self.behaviour_refusal(goal)
+        if refusal is not None:
+            return False, refusal, []
+        events = self._preempt(goal.goal_id)
+        self.task = _Task(goal, self._make(goal.kind, dict(goal.values), recovery=False))
+        events.append(StatusEvent(goal.goal_id, NavState.ACTIVE))
+        return True, "", events
+
     def cancel(self, goal_id: str | None) -> tuple[bool, str, list[StatusEvent]]:
-        """Cancel the active goal (any goal when `goal_id` is None)."""
-        if self.active is None:
+        """Cancel the active goal, a navigation or behaviour goal (any goal when `goal_id` is None)."""
+        active = self.active_id
+        if active is None:
             return False, "no active goal", []
-        if goal_id is not None and goal_id != self.active.goal.goal_id:
+        if goal_id is not None and goal_id != active:
             return False, f"goal {goal_id} is not the active goal", []
-        event = StatusEvent(self.active.goal.goal_id, NavState.CANCELED, NavReason.CANCELED, "canceled on request")
+        event = StatusEvent(active, NavState.CANCELED, NavReason.CANCELED, "canceled on request")
         self._clear()
         return True, "", [event]
 
@@ -237,12 +325,14 @@ class Navigator:
     def _clear(self) -> None:
         self._set_keep_out(())
         self.active = None
+        self.task = None
         self.follower.set_path(np.zeros((0, 2)))
         self.last_command = Command(0.0, 0.0)
 
     def _finish(self, res: StepResult, state: NavState, reason: NavReason = NavReason.NONE, detail: str = "") -> StepResult:
-        assert self.active is not None
-        res.statuses.append(StatusEvent(self.active.goal.goal_id, state, reason, detail))
+        goal_id = self.active_id
+        assert goal_id is not None
+        res.statuses.append(StatusEvent(goal_id, state, reason, detail))
         res.linear = res.angular = 0.0
         self._clear()
         return res
@@ -272,6 +362,8 @@ class Navigator:
         without the e-stop's statuses.
         """
         res = StepResult()
+        if self.task is not None:
+            return self._step_task(res, now, pose, pose_stamp, estop=estop, hold=hold)
         act = self.active
         if act is None:
             self.last_command = Command(0.0, 0.0)
@@ -319,9 +411,41 @@ class Navigator:
             res.notes.append("pose is fresh again: resuming")
             act.stale_since = None
             act.checkpoint, act.checkpoint_time = None, now
-        x, y, _ = pose
         if act.checkpoint is None:
-            act.checkpoint, act.checkpoint_time = (x, y), now
+            act.checkpoint, act.checkpoint_time = (pose[0], pose[1]), now
+        self._now, self._pose, self._res = now, pose, res
+        assert act.tree is not None
+        try:
+            act.tree.tick_once()
+        except _GoalEnded:
+            return res
+        if act.tree.status == TreeStatus.FAILURE:
+            detail = act.failure
+            if act.tree_name != "no_recovery" and act.recoveries:
+                detail = f"{detail}; {act.recoveries} recoveries did not help"
+            return self._finish(res, NavState.ABORTED, NavReason.FAILED_TO_MAKE_PROGRESS, f"{detail} (tree {act.tree_name})")
+        if act.tree.status == TreeStatus.SUCCESS:
+            detail = f"the behaviour tree {act.tree_name} ended without reaching the goal"
+            return self._finish(res, NavState.ABORTED, NavReason.FAILED_TO_MAKE_PROGRESS, detail)
+        self._feedback(res, now, pose)
+        return res
+
+    def _navigate(self, res: StepResult, act: _Active, now: float, pose: Pose2) -> TreeStatus:
+        """The tree's `navigate` leaf: plan at 1 Hz (faster when blocked), follow, check the goal and
+        the progress. FAILURE (with `act.failure`) asks for a recovery; a goal reached or a
+        permanent failure ends the goal (`self.active` None)."""
+        p = self.params
+        x, y, _ = pose
+        goal = act.leg
+        if act.backout is not None:  # backing out with no room to turn, before following again
+            out = act.backout.step(self.context, now, pose)
+            self._command(res, out.command)
+            if out.status is bh.Status.RUNNING:
+                return TreeStatus.RUNNING
+            res.notes.append(f"back-out ended: {out.detail}")
+            act.backout = None
+            self._restart_following(act, now)
+            return TreeStatus.RUNNING
 
         # Goal check (stateful like Nav2's: once xy is reached only the heading is left).
         d_goal = math.hypot(goal.x - x, goal.y - y)
@@ -334,12 +458,6 @@ class Navigator:
         if act.phase is Phase.ROTATE:
             return self._rotate_to_goal(res, act, now, pose)
 
-        if act.phase is Phase.RECOVER:
-            self._recover(res, act, now, pose)
-            if self.active is not None:
-                self._feedback(res, now, pose)
-            return res
-
         # Replan at 1 Hz, when forced, and faster when the costmap shows the path blocked.
         if self.costmap.version != act.checked_version and len(self.follower.path):
             act.checked_version = self.costmap.version
@@ -350,30 +468,34 @@ class Navigator:
         if (act.need_plan and now - act.last_plan >= p.blocked_replan_period) or due:
             self._plan(res, act, now, pose)
             if self.active is None:
-                return res
+                return TreeStatus.FAILURE
         if not len(self.follower.path):  # waiting for a path (a passing robot blocks the goal)
             self.last_command = Command(0.0, 0.0)
-            self._check_blocked(res, act, now, pose, blocked=True)
-            self._feedback(res, now, pose)
-            return res
+            return self._check_blocked(res, act, now, blocked=True)
 
         cmd = self.follower.compute(pose, self.last_command.linear, d_goal, final=act.final_leg)
         if cmd.blocked and d_goal <= goal.xy_tolerance:
             act.phase = Phase.ROTATE
             return self._rotate_to_goal(res, act, now, pose)
-        if cmd.blocked and cmd.rotating and self._backup_free(pose):
-            # Wedged beside an obstacle (the body's rear swings wide): back out at once.
-            self._start_recovery(res, act, now, pose, "no room to turn", kind="backup")
-            self._feedback(res, now, pose)
-            return res
+        if cmd.blocked and cmd.rotating:
+            backout = bh.BackUp(p.backout_distance, p.backout_speed, p.backout_distance / p.backout_speed + 2.0)
+            if backout.free(self.context, pose, p.backout_distance + bh.CHECK_MARGIN):
+                # Wedged beside an obstacle (the body's rear swings wide): back out at once.
+                act.recoveries += 1
+                res.notes.append(f"recovery {act.recoveries}: back out {p.backout_distance:g} m (no room to turn)")
+                backout.start(self.context, now, pose)
+                act.backout = backout
+                self._command(res, Command(0.0, 0.0))
+                return TreeStatus.RUNNING
+        self._command(res, cmd)
+        status = self._check_blocked(res, act, now, cmd.blocked)
+        if status is TreeStatus.RUNNING and act.phase is Phase.FOLLOW:
+            status = self._check_progress(act, now, pose)
+        return status
+
+    def _command(self, res: StepResult, cmd: Command) -> None:
         self.last_command = cmd
         res.linear, res.angular = cmd.linear, cmd.angular
-        self._check_blocked(res, act, now, pose, cmd.blocked)
-        if self.active is not None and act.phase is Phase.FOLLOW:
-            self._check_progress(res, act, now, pose)
-        if self.active is not None:
-            self._feedback(res, now, pose)
-        return res
 
     # --- parts of the tick -----------------------------------------------------------------------
 
@@ -399,22 +521,21 @@ class Navigator:
         act.last_goal_distance = d_target
         return d_target <= precision or d_goal <= self.params.goal_precision * goal.xy_tolerance or passing
 
-    def _rotate_to_goal(self, res: StepResult, act: _Active, now: float, pose: Pose2) -> StepResult:
+    def _rotate_to_goal(self, res: StepResult, act: _Active, now: float, pose: Pose2) -> TreeStatus:
         goal = act.leg
         if goal.yaw is None:
-            return self._finish(res, NavState.SUCCEEDED)
+            self._finish(res, NavState.SUCCEEDED)
+            return TreeStatus.SUCCESS
         err = abs(wrap(goal.yaw - pose[2]))
         if err <= max(0.5 * goal.yaw_tolerance, 0.02):
-            return self._finish(res, NavState.SUCCEEDED)
+            self._finish(res, NavState.SUCCEEDED)
+            return TreeStatus.SUCCESS
         cmd = rotate_command(pose, goal.yaw, self.params.controller, self.checker)
         if cmd.blocked and err <= goal.yaw_tolerance:
-            return self._finish(res, NavState.SUCCEEDED, detail="heading within tolerance; turning further is blocked")
-        self.last_command = cmd
-        res.linear, res.angular = cmd.linear, cmd.angular
-        self._check_blocked(res, act, now, pose, cmd.blocked)
-        if self.active is not None:
-            self._feedback(res, now, pose)
-        return res
+            self._finish(res, NavState.SUCCEEDED, detail="heading within tolerance; turning further is blocked")
+            return TreeStatus.SUCCESS
+        self._command(res, cmd)
+        return self._check_blocked(res, act, now, cmd.blocked)
 
     def _plan(self, res: StepResult, act: _Active, now: float, pose: Pose2) -> None:
         p = self.params
@@ -475,97 +596,102 @@ class Navigator:
                 target = (goal.x, goal.y)
         return pts, target
 
-    def _check_blocked(self, res: StepResult, act: _Active, now: float, pose: Pose2, blocked: bool) -> None:
+    def _check_blocked(self, res: StepResult, act: _Active, now: float, blocked: bool) -> TreeStatus:
+        """FAILURE once an imminent collision has stopped the robot for `blocked_recovery_time`."""
         if not blocked:
             act.blocked_since = None
-            return
+            return TreeStatus.RUNNING
         if act.blocked_since is None:
             act.blocked_since = now
             res.notes.append("collision imminent: stopped, replanning")
         act.need_plan = act.force_switch = True
         if now - act.blocked_since >= self.params.blocked_recovery_time:
-            self._start_recovery(res, act, now, pose, "blocked by an obstacle")
+            act.failure = "blocked by an obstacle"
+            return TreeStatus.FAILURE
+        return TreeStatus.RUNNING
 
-    def _check_progress(self, res: StepResult, act: _Active, now: float, pose: Pose2) -> None:
+    def _check_progress(self, act: _Active, now: float, pose: Pose2) -> TreeStatus:
+        """FAILURE when the robot moved less than `progress_distance` in `progress_time` (Nav2's
+        SimpleProgressChecker)."""
         if act.checkpoint is None:
             act.checkpoint, act.checkpoint_time = (pose[0], pose[1]), now
-            return
+            return TreeStatus.RUNNING
         if math.hypot(pose[0] - act.checkpoint[0], pose[1] - act.checkpoint[1]) >= self.params.progress_distance:
             act.checkpoint, act.checkpoint_time = (pose[0], pose[1]), now
         elif now - act.checkpoint_time > self.params.progress_time:
-            why = f"moved less than {self.params.progress_distance:g} m in {self.params.progress_time:g} s"
-            self._start_recovery(res, act, now, pose, why)
+            act.failure = f"moved less than {self.params.progress_distance:g} m in {self.params.progress_time:g} s"
+            return TreeStatus.FAILURE
+        return TreeStatus.RUNNING
 
-    def _start_recovery(
-        self, res: StepResult, act: _Active, now: float, pose: Pose2, why: str, *, kind: str | None = None
-    ) -> None:
-        p = self.params
-        act.recoveries += 1
-        if act.recoveries > p.max_recoveries:
-            detail = f"{why}; {p.max_recoveries} recoveries did not help"
-            self._finish(res, NavState.ABORTED, NavReason.FAILED_TO_MAKE_PROGRESS, detail)
-            return
-        kind = kind or _RECOVERIES[(act.recoveries - 1) % len(_RECOVERIES)]
-        rec = _Recovery(kind, now, pose)
-        if kind == "backup" and not self._backup_free(pose):
-            rec.kind = "spin"
-        if rec.kind == "spin":
-            toward = wrap(math.atan2(act.leg.y - pose[1], act.leg.x - pose[0]) - pose[2])
-            rec.direction = 1.0 if toward >= 0 else -1.0
-            if not self.checker.rotation_free(pose, rec.direction * p.spin_angle):
-                rec.direction = -rec.direction
-                if not self.checker.rotation_free(pose, rec.direction * p.spin_angle):
-                    rec.kind = "wait"
-        res.notes.append(f"recovery {act.recoveries}/{p.max_recoveries}: {rec.kind} ({why})")
-        res.linear = res.angular = 0.0
-        self.last_command = Command(0.0, 0.0)
-        if rec.kind == "clear":
-            self.costmap.clear_obstacles()
-            self._end_recovery(act, now)
-            return
-        act.phase = Phase.RECOVER
-        act.recovery = rec
-
-    def _backup_free(self, pose: Pose2) -> bool:
-        p = self.params
-        t = p.backup_distance / p.backup_speed
-        return not self.checker.collides(arc(pose, -p.backup_speed, 0.0, np.linspace(0.1, t + 0.5, 8))).any()
-
-    def _end_recovery(self, act: _Active, now: float) -> None:
+    def _restart_following(self, act: _Active, now: float) -> None:
+        """Follow afresh (after a recovery or a back-out): a new plan and progress window."""
         act.phase = Phase.FOLLOW
-        act.recovery = None
         act.blocked_since = None
         act.checkpoint, act.checkpoint_time = None, now
         act.need_plan = act.force_switch = True
         act.last_plan = -math.inf
 
-    def _recover(self, res: StepResult, act: _Active, now: float, pose: Pose2) -> None:
+    # --- the tree's leaves and behaviour goals ------------------------------------------------------
+
+    def _leaf(self, kind: str, values: Mapping[str, float]) -> py_trees.behaviour.Behaviour:
+        if kind == "navigate":
+            return _NavigateLeaf(self)
+        return _BehaviourLeaf(self, kind, dict(values))
+
+    def _on_recovery(self, number: int, retries: int) -> None:
+        act = self.active
+        assert act is not None
+        act.recoveries += 1
+        self._recovery_label = f"recovery {number}/{retries}"
+
+    def _make(self, kind: str, values: dict[str, float], *, recovery: bool) -> bh.Behaviour:
+        """A behaviour with `values`, the navigator's parameters for those left out. A recovery spin
+        turns toward the goal first, and the other way when that sweep is blocked."""
         p = self.params
-        rec = act.recovery
-        assert rec is not None
-        elapsed = now - rec.started
-        done = False
-        cmd = Command(0.0, 0.0)
-        if rec.kind == "backup":
-            moved = math.hypot(pose[0] - rec.origin[0], pose[1] - rec.origin[1])
-            if moved >= p.backup_distance or elapsed > p.backup_distance / p.backup_speed + 2.0 or not self._backup_free(pose):
-                done = True
-            else:
-                cmd = Command(-p.backup_speed, 0.0)
-        elif rec.kind == "spin":
-            target = wrap(rec.origin[2] + rec.direction * p.spin_angle)
-            c = rotate_command(pose, target, p.controller, self.checker)
-            if abs(wrap(target - pose[2])) < 0.05 or c.blocked or elapsed > p.spin_angle / p.controller.rotate_angular + 3.0:
-                done = True
-            else:
-                cmd = c
-        else:
-            done = elapsed >= p.wait_time
-        if done:
-            self._end_recovery(act, now)
-            cmd = Command(0.0, 0.0)
-        self.last_command = cmd
-        res.linear, res.angular = cmd.linear, cmd.angular
+        allowance = values.get("time_allowance", p.time_allowance)
+        if kind == "spin":
+            angle = values.get("angle", p.spin_angle)
+            if recovery and self.active is not None:
+                leg, (x, y, yaw) = self.active.leg, self._pose
+                toward = wrap(math.atan2(leg.y - y, leg.x - x) - yaw)
+                angle = math.copysign(angle, toward if toward != 0 else 1.0)
+            return bh.Spin(angle, allowance, either_way=recovery)
+        if kind == "backup":
+            return bh.BackUp(values.get("distance", p.backup_distance), values.get("speed", p.backup_speed), allowance)
+        if kind == "drive_on_heading":
+            distance = values.get("distance", p.drive_on_heading_distance)
+            return bh.DriveOnHeading(distance, values.get("speed", p.drive_on_heading_speed), allowance)
+        if kind == "wait":
+            return bh.Wait(values.get("duration", p.wait_time))
+        assert kind == "clear_costmap", kind
+        return bh.ClearCostmap()
+
+    def _step_task(
+        self, res: StepResult, now: float, pose: Pose2 | None, pose_stamp: float, *, estop: bool, hold: str | None
+    ) -> StepResult:
+        """One tick of a behaviour goal. The e-stop aborts it (a motion is not resumed later), as
+        do a hold (no fresh scans) and a missing or stale pose."""
+        task = self.task
+        assert task is not None
+        self.last_command = Command(0.0, 0.0)
+        if estop:
+            return self._finish(res, NavState.ABORTED, NavReason.ESTOP, "stopped by the emergency stop")
+        if hold is not None:
+            return self._finish(res, NavState.ABORTED, NavReason.FAILED_TO_MAKE_PROGRESS, f"stopped: {hold}")
+        if pose is None or now - pose_stamp > self.params.pose_timeout:
+            return self._finish(res, NavState.ABORTED, NavReason.NO_POSE, "no fresh pose")
+        ctx = self.context
+        if not task.started:
+            task.started = True
+            task.behaviour.start(ctx, now, pose)
+        out = task.behaviour.step(ctx, now, pose)
+        if out.status is bh.Status.SUCCESS:
+            return self._finish(res, NavState.SUCCEEDED, detail=out.detail)
+        if out.status is bh.Status.FAILURE:
+            reason = NavReason.TIMED_OUT if out.timed_out else NavReason.FAILED_TO_MAKE_PROGRESS
+            return self._finish(res, NavState.ABORTED, reason, out.detail)
+        self._command(res, out.command)
+        return res
 
     def _feedback(self, res: StepResult, now: float, pose: Pose2 | None) -> None:
         act = self.active
@@ -586,3 +712,61 @@ class Navigator:
             eta += abs(wrap(act.goal.yaw - pose[2])) / c.rotate_angular
         poses_remaining = len(ahead) if act.goal.through_poses else 0
         res.feedback = Feedback(act.goal.goal_id, remaining, eta, now - act.started, act.recoveries, pose, poses_remaining)
+
+
+class _NavigateLeaf(py_trees.behaviour.Behaviour):
+    """The tree's `navigate` leaf: Nav2's PipelineSequence of ComputePathToPose at 1 Hz and
+    FollowPath, with the goal checker (Navigator._navigate)."""
+
+    def __init__(self, nav: Navigator) -> None:
+        super().__init__("navigate")
+        self.nav = nav
+
+    def initialise(self) -> None:
+        act = self.nav.active
+        assert act is not None
+        if act.tree is not None and act.tree.status != TreeStatus.INVALID:  # after a recovery, not at the start
+            self.nav._restart_following(act, self.nav._now)
+
+    def update(self) -> TreeStatus:
+        nav = self.nav
+        act = nav.active
+        assert act is not None
+        status = nav._navigate(nav._res, act, nav._now, nav._pose)
+        if nav.active is None:
+            raise _GoalEnded
+        return status
+
+
+class _BehaviourLeaf(py_trees.behaviour.Behaviour):
+    """A tree leaf running one of services/nav/behaviours.py's behaviours as a recovery."""
+
+    def __init__(self, nav: Navigator, kind: str, values: dict[str, float]) -> None:
+        super().__init__(kind)
+        self.nav = nav
+        self.kind = kind
+        self.values = values
+        self.behaviour: bh.Behaviour | None = None
+
+    def initialise(self) -> None:
+        nav = self.nav
+        act = nav.active
+        assert act is not None
+        self.behaviour = nav._make(self.kind, self.values, recovery=True)
+        self.behaviour.start(nav.context, nav._now, nav._pose)
+        nav._res.notes.append(f"{nav._recovery_label}: {self.kind} ({act.failure})")
+        nav._command(nav._res, Command(0.0, 0.0))
+
+    def update(self) -> TreeStatus:
+        nav = self.nav
+        act = nav.active
+        assert act is not None and self.behaviour is not None
+        out = self.behaviour.step(nav.context, nav._now, nav._pose)
+        nav._command(nav._res, out.command)
+        if out.status is bh.Status.RUNNING:
+            return TreeStatus.RUNNING
+        if out.status is bh.Status.FAILURE:
+            act.failure = out.detail
+            nav._res.notes.append(f"{self.kind} failed: {out.detail}")
+            return TreeStatus.FAILURE
+        return TreeStatus.SUCCESS

@@ -26,6 +26,8 @@ def parse_args(argv: list[str] | None) -> tuple[NavSettings, ZenohSettings]:
         parser.error(problem)
     zsettings = settings_or_refuse(parser, args)
     section = section_or_refuse(parser, args.params, nav_params.SECTION, nav_params.Section)
+    if problem := nav_params.tree_problem(section):
+        parser.error(f"--params {problem}")
     params = ParamServer(nav_params.SECTION, section)
     return NavSettings(args.robot, args.robots, not args.no_obstacles, params), zsettings
 

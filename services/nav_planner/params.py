@@ -21,6 +21,7 @@ from services.nav.navigator import NavigatorParams
 from services.nav.planner import PlannerParams
 from services.nav.robots_layer import RobotsLayerParams
 from services.nav.smoother import SmootherParams
+from services.nav.tree import TREES, TreeError, TreeParams, check_params
 
 SECTION = "nav_planner"
 
@@ -35,10 +36,18 @@ Navigator = group_model("NavigatorGroup", NavigatorParams, {
     "max_recoveries": spec("", 0, 100, "recoveries before the goal aborts (Nav2's number_of_retries)", live=True),
     "pose_timeout": spec("s", 0.05, 10.0, "a pose older than this stops the robot", live=True),
     "no_pose_abort": spec("s", 0.1, 60.0, "... and aborts the goal after this long", live=True),
-    "backup_distance": spec("m", 0.0, 1.0, "back-up recovery distance", live=True),
-    "backup_speed": spec("m/s", 0.01, 0.26, "back-up recovery speed", live=True),
-    "spin_angle": spec("rad", 0.0, 2 * math.pi, "spin recovery angle", live=True),
-    "wait_time": spec("s", 0.0, 30.0, "wait recovery duration", live=True),
+    "backup_distance": spec("m", 0.01, 5.0, "a tree's back-up without its own distance (Nav2's default tree: 0.30)",
+                            live=True),
+    "backup_speed": spec("m/s", 0.01, 0.26, "... and speed (Nav2's default tree: 0.05)", live=True),
+    "spin_angle": spec("rad", 0.01, 4 * math.pi, "a tree's spin without its own angle (Nav2's default tree: 1.57)",
+                       live=True),
+    "wait_time": spec("s", 0.0, 600.0, "a tree's wait without its own duration (Nav2's default tree: 5)", live=True),
+    "drive_on_heading_distance": spec("m", 0.01, 5.0, "a tree's drive-on-heading without its own distance", live=True),
+    "drive_on_heading_speed": spec("m/s", 0.01, 0.26, "... and speed (Nav2's defaults: 0.15 m at 0.025 m/s)", live=True),
+    "time_allowance": spec("s", 0.1, 600.0, "a spin, back-up or drive-on-heading not done within this fails (Nav2's 10)",
+                           live=True),
+    "backout_distance": spec("m", 0.0, 1.0, "wedged with no room to turn: back out this far at once ...", live=True),
+    "backout_speed": spec("m/s", 0.01, 0.26, "... at this speed", live=True),
     "feedback_period": spec("s", 0.05, 10.0, "between two feedback messages", live=True),
     "goal_precision": spec("", 0.05, 1.0, "keep closing in until this share of the xy tolerance", live=True),
     "min_precision": spec("m", 0.0, 0.5, "closing in never aims closer than this", live=True),
@@ -126,16 +135,36 @@ Robots = group_model("RobotsLayerGroup", RobotsLayerParams, {
     "pose_max_age": spec("s", 0.1, 60.0, "a robot whose newest pose is older than this is left out", live=True),
 })  # fmt: skip
 
+Trees = group_model("BehaviourTreesGroup", TreeParams, {
+    "default": spec("", None, None, f"the behaviour tree of a goal whose behaviour is not mapped: {', '.join(TREES)} "
+                    "or custom", live=True),
+    "by_behaviour": spec("", None, None, "NavGoal.behaviour -> tree, e.g. SEARCH=no_backup,HOME=nav2_default", live=True),
+    "custom": spec("", None, None, "a tree description in JSON (see services/nav/tree.py), chosen by the name custom",
+                   live=True),
+})  # fmt: skip
+
 Section = section_model("NavPlannerSection", {"navigator": Navigator, "controller": Controller, "planner": Planner,
                                               "costmap": Costmap, "velocity_smoother": Smoother,
-                                              "collision_monitor": Monitor, "robots_layer": Robots})  # fmt: skip
+                                              "collision_monitor": Monitor, "behaviour_trees": Trees,
+                                              "robots_layer": Robots})  # fmt: skip
 
 
 def navigator_params(section: BaseModel) -> NavigatorParams:
     """The NavigatorParams (with its controller and planner) a section holds."""
     controller = apply(ControllerParams(), group(section, "controller"))
     planner = apply(PlannerParams(), group(section, "planner"))
-    return apply(NavigatorParams(), group(section, "navigator"), controller=controller, planner=planner)
+    trees = apply(TreeParams(), group(section, "behaviour_trees"))
+    return apply(NavigatorParams(), group(section, "navigator"), controller=controller, planner=planner, trees=trees)
+
+
+def tree_problem(section: BaseModel) -> str | None:
+    """What is wrong with the section's behaviour trees (a tree that does not exist or a malformed
+    description, named in full), or None."""
+    try:
+        check_params(apply(TreeParams(), group(section, "behaviour_trees")))
+    except TreeError as exc:
+        return f"{SECTION}.{exc}"
+    return None
 
 
 def costmap_params(section: BaseModel) -> CostmapParams:
@@ -143,7 +172,10 @@ def costmap_params(section: BaseModel) -> CostmapParams:
 
 
 def live_update(current: NavigatorParams, section: BaseModel) -> NavigatorParams:
-    """`current` with the section's live values (the navigator and controller groups); the rest stays."""
+    """`current` with the section's live values (the navigator, controller and behaviour-tree groups);
+    the rest stays. ValueError for trees that cannot be used (ParamServer then refuses the set)."""
+    if problem := tree_problem(section):
+        raise ValueError(problem)
     new = navigator_params(section)
     controller = dataclasses.replace(new.controller, footprint_padding=current.controller.footprint_padding)
     return dataclasses.replace(new, controller=controller, planner=current.planner)

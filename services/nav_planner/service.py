@@ -21,6 +21,7 @@ starts or restarts during a stop learns it from the simulator and holds too.
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
 import math
 from collections import OrderedDict
@@ -36,17 +37,23 @@ from bus_schema.messages import (
     EStop,
     EStopState,
     LaserScan,
+    NavBackUp,
+    NavBehaviourRequest,
     NavCancel,
     NavCancelResponse,
+    NavClearCostmap,
+    NavDriveOnHeading,
     NavFeedback,
     NavGoal,
     NavGoalResponse,
     NavPlan,
     NavResultReply,
     NavResultRequest,
+    NavSpin,
     NavState,
     NavStatus,
     NavThroughPoses,
+    NavWait,
     Odometry,
     RobotPose,
     Twist,
@@ -56,7 +63,7 @@ from bus_schema.stamped import StampedHistory
 from services.nav.collision_monitor import CollisionMonitor, scan_points
 from services.nav.costmap import Costmap
 from services.nav.geometry import Pose2, compose, inverse, wrap
-from services.nav.navigator import GoalSpec, Navigator, StatusEvent, StepResult
+from services.nav.navigator import BehaviourGoal, GoalSpec, Navigator, StatusEvent, StepResult
 from services.nav.pose_history import PoseHistory
 from services.nav.robots_layer import OtherRobot, RobotsLayer
 from services.nav.smoother import VelocitySmoother
@@ -158,7 +165,8 @@ class NavPlannerService:
         self._estop = False
         self.estop_states: Reliable[EStopState] | None = None  # the simulator's, latched
         self.ticks = 0
-        self._requests: list[tuple[float, GoalSpec | str]] = []  # (stamp it counts from [s], goal or id to cancel)
+        # (stamp it counts from [s], goal, behaviour goal or id to cancel)
+        self._requests: list[tuple[float, GoalSpec | BehaviourGoal | str]] = []
         self._ticked_through = -math.inf  # the clock stamp of the newest tick [s]
         self._tick_waiters: list[tuple[float, asyncio.Future[None]]] = []
         self._refused = RateLimitedLog(log)
@@ -245,7 +253,7 @@ class NavPlannerService:
     async def on_goal(self, goal: NavGoal) -> NavGoalResponse:
         spec = GoalSpec(
             goal.goal_id, goal.x, goal.y, goal.yaw, goal.xy_tolerance, goal.yaw_tolerance, goal.time_limit,
-            tuple((k.x, k.y, k.radius) for k in goal.keep_out),
+            tuple((k.x, k.y, k.radius) for k in goal.keep_out), behaviour=goal.behaviour,
         )  # fmt: skip
         return self._submit(spec, goal.stamp, goal.behaviour)
 
@@ -255,7 +263,7 @@ class NavPlannerService:
         spec = GoalSpec(
             goal.goal_id, last.x, last.y, last.yaw, goal.xy_tolerance, goal.yaw_tolerance, goal.time_limit,
             tuple((k.x, k.y, k.radius) for k in goal.keep_out), via=tuple((w.x, w.y) for w in goal.poses[:-1]),
-            through_poses=True,
+            through_poses=True, behaviour=goal.behaviour,
         )  # fmt: skip
         return self._submit(spec, goal.stamp, goal.behaviour)
 
@@ -273,6 +281,28 @@ class NavPlannerService:
                  spec.xy_tolerance, behaviour)  # fmt: skip
         return NavGoalResponse(goal_id=spec.goal_id, accepted=True)
 
+    def on_behaviour(self, kind: str, request: NavBehaviourRequest) -> NavGoalResponse:
+        """A behaviour as a goal of its own (`{robot}/nav/behaviour/{kind}`): refused while a
+        navigation goal is active or pending, or the e-stop is engaged; it preempts an earlier
+        behaviour goal, as Nav2's behaviour server runs one at a time."""
+        counted_from = self._counted_from(request.stamp)
+        values = request.model_dump(exclude={"goal_id", "stamp"})
+        goal = BehaviourGoal(request.goal_id, kind, tuple(sorted((k, float(v)) for k, v in values.items())))
+        pending = self._pending()
+        reason: str | None
+        if self._estop:
+            reason = "the emergency stop is engaged"
+        elif pending is not None and pending[1]:
+            reason = f"navigation goal {pending[0]} is active: behaviours run only between goals (cancel it first)"
+        else:
+            reason = self.nav.behaviour_refusal(goal) if self.nav.active is None else None
+        if reason is not None:
+            log.warning("behaviour %s %s rejected: %s", kind, request.goal_id, reason)
+            return NavGoalResponse(goal_id=request.goal_id, accepted=False, reason=reason[:256])
+        self._requests.append((counted_from, goal))
+        log.info("behaviour %s %s accepted: %s", kind, request.goal_id, dict(goal.values))
+        return NavGoalResponse(goal_id=request.goal_id, accepted=True)
+
     def on_result(self, request: NavResultRequest) -> NavResultReply:
         """The last status of a recent goal (the newest goal's for a null id): latched, so a client
         that restarted or missed the status learns how its goal ended."""
@@ -282,12 +312,19 @@ class NavPlannerService:
         status = None if goal_id is None else self.results.get(goal_id)
         return NavResultReply(goal_id=goal_id, found=status is not None, status=status)
 
-    def _pending_goal(self) -> str | None:
-        """The goal that will be active once the queued requests take effect."""
-        goal_id = self.nav.active.goal.goal_id if self.nav.active is not None else None
+    def _pending(self) -> tuple[str, bool] | None:
+        """The goal that will be active once the queued requests take effect (its id, and whether it
+        is a navigation goal), or None."""
+        active = self.nav.active_id
+        pending = None if active is None else (active, self.nav.active is not None)
         for _, request in self._requests:
-            goal_id = request.goal_id if isinstance(request, GoalSpec) else None
-        return goal_id
+            pending = None if isinstance(request, str) else (request.goal_id, isinstance(request, GoalSpec))
+        return pending
+
+    def _pending_goal(self) -> str | None:
+        """The id of the goal that will be active once the queued requests take effect."""
+        pending = self._pending()
+        return None if pending is None else pending[0]
 
     async def on_cancel(self, cancel: NavCancel) -> NavCancelResponse:
         counted_from = await self._ticked_up_to_stamp(cancel.stamp)
@@ -306,6 +343,11 @@ class NavPlannerService:
             _, request = self._requests.pop(0)
             if isinstance(request, GoalSpec):
                 _, _, events = self.nav.accept(request, now)
+                self._publish_statuses(events)
+            elif isinstance(request, BehaviourGoal):
+                accepted, reason, events = self.nav.accept_behaviour(request, now)
+                if not accepted:  # a navigation goal took over after it was answered (cannot happen in order)
+                    events = [StatusEvent(request.goal_id, NavState.ABORTED, detail=reason)]
                 self._publish_statuses(events)
             else:
                 canceled, _, events = self.nav.cancel(request)
@@ -479,6 +521,14 @@ async def run(bus: Bus, settings: NavSettings, stop: asyncio.Event) -> None:
     bus.serve(keys.nav_cancel(settings.robot), NavCancel, service.on_cancel)
     bus.serve(keys.nav_through_poses(settings.robot), NavThroughPoses, service.on_through_poses)
     bus.serve(keys.nav_result(settings.robot), NavResultRequest, service.on_result)
+    behaviours: tuple[tuple[str, str, type[NavBehaviourRequest]], ...] = (
+        ("spin", keys.nav_spin(settings.robot), NavSpin), ("backup", keys.nav_backup(settings.robot), NavBackUp),
+        ("drive_on_heading", keys.nav_drive_on_heading(settings.robot), NavDriveOnHeading),
+        ("wait", keys.nav_wait(settings.robot), NavWait),
+        ("clear_costmap", keys.nav_clear_costmap(settings.robot), NavClearCostmap),
+    )  # fmt: skip
+    for kind, key, request in behaviours:
+        bus.serve(key, request, functools.partial(service.on_behaviour, kind))
     log.info("nav planner up for %s (obstacles %s); waiting for the clock", settings.robot, settings.with_obstacles)
     await clock.wait_started()
     async for now in clock.every(CONTROL_PERIOD):
