@@ -286,14 +286,14 @@ class Navigator:
         value is unknown or out of range (the ranges of a tree's leaves); None when it would run."""
         if self.active is not None:
             return f"navigation goal {self.active.goal.goal_id} is active: behaviours run only between goals (cancel it first)"
-        try:
-            bt.validate({goal.kind: dict(goal.values)} if goal.kind in BEHAVIOURS else goal.kind, "request")
-        except bt.TreeError as exc:
-            msg = str(exc)
-            if "needs a 'navigate' leaf" not in msg:
-                return msg
         if goal.kind not in BEHAVIOURS:
             return f"unknown behaviour {goal.kind!r}; known: {', '.join(BEHAVIOURS)}"
+        try:
+            bt.validate({goal.kind: dict(goal.values)}, "request")
+        except bt.TreeError as exc:
+            msg = str(exc)
+            if "needs a 'navigate' leaf" not in msg:  # the values are fine: it is not a navigation tree
+                return msg
         return None
 
     def accept_behaviour(self, goal: BehaviourGoal, now: float) -> tuple[bool, str, list[StatusEvent]]:
