@@ -421,7 +421,7 @@ class Navigator:
             return res
         if act.tree.status == TreeStatus.FAILURE:
             detail = act.failure
-            if act.tree_name != "no_recovery" and act.recoveries:
+            if act.recoveries:
                 detail = f"{detail}; {act.recoveries} recoveries did not help"
             return self._finish(res, NavState.ABORTED, NavReason.FAILED_TO_MAKE_PROGRESS, f"{detail} (tree {act.tree_name})")
         if act.tree.status == TreeStatus.SUCCESS:

@@ -6,7 +6,9 @@ ABORTED / CANCELED go out on `{robot}/nav/status`, feedback at 4 Hz on `{robot}/
 followed path on `{robot}/nav/plan` whenever it changes. Statuses are latched twice over for a
 client that missed them: the kept publisher of `{robot}/nav/status` holds the last STATUS_HISTORY
 for a late subscriber with history, and `{robot}/nav/result` answers with the last status of each
-of the latest RESULTS_KEPT goals.
+of the latest RESULTS_KEPT goals. The behaviours (spin, back-up, drive-on-heading, wait,
+clear-costmap) are queryables too, `{robot}/nav/behaviour/{name}`, each request run as a goal of
+its own with the same statuses (see services/nav/navigator.py for when one is refused).
 
 The robot's pose is composed like tf2 does it: the last map-frame pose (published by the pose
 service at the odometry rate) fixes map -> odom, and the newest odometry is composed onto it, so a
