@@ -115,18 +115,23 @@ class TestPlan:
         assert "--lockstep" not in out
 
     def test_lockstep_runs_every_mission_in_the_lock_step(self, capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
-        """--lockstep passes `--lockstep` to every mission; a run made without it is not reused for it."""
+        """--lockstep (and --compose) pass on to every mission; a run made otherwise is not reused for it."""
         argv = ["bench", "mission", "--robots", "1,2", "--runs", "2", "--lockstep", "--dry-run", "--out", str(tmp_path)]
         assert cli.main(argv) == 0
         out = capsys.readouterr().out
         assert out.count("deploy.cli up") == 4 and out.count("--lockstep") == 4 and "in lock step" in out
+        assert "--compose" not in out
+        assert cli.main([*argv, "--compose"]) == 0
+        out = capsys.readouterr().out
+        assert out.count("--compose") == 4 and "composed" in out
         spec = mission.plan(["seed"], [1], [1], 30.0, tmp_path, lockstep=True)[0]
         spec = MissionSpec(spec.name, tmp_path, 1, 1, 30.0, "seed", extra=spec.extra)
         here = {"revision": "abc1234", "dirty": False}
         summary = {"exit_code": 0, "robots": 1, "seed": 1, "duration": 30.0, "strategy": "seed", "speed": "max", "camera": "fast",
                    "git": here}  # fmt: skip
-        for lockstep, reused in ((True, True), (False, False)):
-            (tmp_path / "summary.json").write_text(json.dumps(summary | {"lockstep": lockstep}), encoding="utf-8")
+        for lockstep, compose, reused in ((True, False, True), (False, False, False), (True, True, False)):
+            (tmp_path / "summary.json").write_text(json.dumps(summary | {"lockstep": lockstep, "compose": compose}),
+                                                   encoding="utf-8")  # fmt: skip
             assert mission.reusable(spec, here) is reused
 
     def test_resume_reuses_only_matching_completed_runs(self, tmp_path: Path) -> None:

@@ -55,11 +55,13 @@ def plan(
     speed: str = "max",
     camera: str = "fast",
     lockstep: bool = False,
+    compose: bool = False,
 ) -> list[MissionSpec]:
     """Every configuration's missions, the slowest first (more robots) so parallel jobs finish
     together; each under OUT/runs/<strategy>-r<N>-s<seed>/. With `lockstep`, every mission runs
-    `auro up --lockstep`: exact and repeatable, whatever the machine's load."""
-    extra = ("--lockstep",) if lockstep else ()
+    `auro up --lockstep`: exact and repeatable, whatever the machine's load; with `compose`, `auro up
+    --compose` (the same services in fewer processes: in the lock step, the same log.csv, sooner)."""
+    extra = (("--lockstep",) if lockstep else ()) + (("--compose",) if compose else ())
     return [
         MissionSpec(run_name(s, n, seed), out / "runs" / run_name(s, n, seed), n, seed, duration, s, speed, camera, extra)
         for n in sorted(robots, reverse=True)
@@ -91,6 +93,7 @@ def reusable(spec: MissionSpec, git: dict[str, Any]) -> bool:
         and s.get("speed") == spec.speed
         and s.get("camera") == spec.camera
         and bool(s.get("lockstep")) == ("--lockstep" in spec.extra)
+        and bool(s.get("compose")) == ("--compose" in spec.extra)
     )
 
 
@@ -111,6 +114,8 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument("--camera", choices=a.CAMERAS, default="fast", help="camera mode (default %(default)s)")
     p.add_argument("--lockstep", action="store_true",
                    help="run every mission in the exact lock step (auro up --lockstep): the same scores on a busy machine")
+    p.add_argument("--compose", action="store_true",
+                   help="run every mission composed (auro up --compose): fewer processes, the same services")
     p.add_argument("--out", type=Path, default=Path("out/bench"), help="output folder (default %(default)s)")
     p.add_argument("--resume", action="store_true", help="keep completed runs of the same configuration found in OUT/runs")
     p.add_argument("--dry-run", action="store_true", help="print the missions that would run, run nothing")
@@ -158,14 +163,15 @@ def cmd_mission(args: argparse.Namespace, parser: argparse.ArgumentParser) -> in
     seeds = _check(args, parser)
     out = args.out.expanduser().resolve()
     specs = plan(args.strategy, args.robots, seeds, args.duration, out, speed=args.speed, camera=args.camera,
-                 lockstep=args.lockstep)  # fmt: skip
+                 lockstep=args.lockstep, compose=args.compose)  # fmt: skip
     if ORACLE in args.strategy:
         print("WARNING: strategy 'oracle' reads ground truth (sim/truth): a benchmark bound, not robot logic", file=sys.stderr)
     git = git_state()
     todo = [s for s in specs if not (args.resume and reusable(s, git))]
     print(
         f"bench mission: {len(specs)} mission(s) = {len(args.strategy)} strategy(ies) x {len(args.robots)} fleet size(s) x "
-        f"{len(seeds)} seed(s) {seeds}, {args.duration:g} sim s each{' in lock step' if args.lockstep else ''}, "
+        f"{len(seeds)} seed(s) {seeds}, {args.duration:g} sim s each{' in lock step' if args.lockstep else ''}"
+        f"{', composed' if args.compose else ''}, "
         f"{args.jobs} at once -> {out}"
         + (f"; {len(specs) - len(todo)} reused" if len(todo) < len(specs) else "")
     )
@@ -193,6 +199,7 @@ def cmd_mission(args: argparse.Namespace, parser: argparse.ArgumentParser) -> in
         "speed": args.speed,
         "camera": args.camera,
         "lockstep": args.lockstep,
+        "compose": args.compose,
         "wall_seconds": round(wall, 1),
         "missions_run": len(todo),
         "failed": [o.spec.name for o in outcomes if not o.ok],
