@@ -121,14 +121,13 @@ class RobotsLayer:
         r1, c1 = min(r1 + n, cm.height - 1), min(c1 + n, cm.width - 1)
         if r0 > r1 or c0 > c1:
             return
-        rows, cols = np.mgrid[r0 : r1 + 1, c0 : c1 + 1]
-        cx = (cm.origin[0] + (cols.ravel() + 0.5) * cm.resolution)[:, None]
-        cy = (cm.origin[1] + (rows.ravel() + 0.5) * cm.resolution)[:, None]
-        d = np.hypot(cx - xy[None, :, 0], cy - xy[None, :, 1])
+        # Cell centres by row and by column, against every point: (rows, cols, points).
+        cx = cm.origin[0] + (np.arange(c0, c1 + 1) + 0.5) * cm.resolution
+        cy = cm.origin[1] + (np.arange(r0, r1 + 1) + 0.5) * cm.resolution
+        d = np.hypot(cx[None, :, None] - xy[None, None, :, 0], cy[:, None, None] - xy[None, None, :, 1])
         if weights is None:
-            cost = self._footprint_cost(d - self.params.footprint_radius)
+            best = np.where(d <= reach, self._footprint_cost(d - self.params.footprint_radius), 0.0).max(axis=2)
         else:
-            cost = np.where(d < reach, weights[None, :], 0.0)
-        best = np.where(d <= reach, cost, 0.0).max(axis=1)
+            best = np.where(d < reach, weights, 0.0).max(axis=2)
         window = out[r0 : r1 + 1, c0 : c1 + 1]
-        np.maximum(window, np.minimum(best, float(INSCRIBED)).astype(np.uint8).reshape(window.shape), out=window)
+        np.maximum(window, np.minimum(best, float(INSCRIBED)).astype(np.uint8), out=window)
