@@ -187,13 +187,21 @@ async def test_a_real_planner_plans_round_a_robot_only_the_bus_shows(bus: Bus, p
     params = tmp_path / "params.yaml"
     params.write_text("nav_planner:\n  robots_layer:\n    pose_max_age: 60.0\n", encoding="utf-8")
     stack = Stack(bus, dict(proc_env, AURO_PARAMS=str(params)), tmp_path, 1)
+    announcer: asyncio.Task[None] | None = None
     try:
         await stack.start()
-        bus.publish(keys.pose_10hz("robot2"), RobotPose(stamp=0.0, x=PHANTOM[0], y=PHANTOM[1], yaw=math.pi / 2))
-        await asyncio.sleep(0.5)  # the planner drains it at its next tick
+        phantom = RobotPose(stamp=0.0, x=PHANTOM[0], y=PHANTOM[1], yaw=math.pi / 2)
+
+        async def announce() -> None:  # the same pose again and again: one sample lost under load changes nothing
+            while True:
+                bus.publish(keys.pose_10hz("robot2"), phantom)
+                await asyncio.sleep(0.1)
+
+        announcer = asyncio.create_task(announce())
+        await asyncio.sleep(1.0)  # the planner drains it at its next ticks
         goal = NavGoal(goal_id="past-phantom", x=GOAL[0], y=GOAL[1], yaw=None, xy_tolerance=0.15, time_limit=60.0)
         assert (await stack.goal("robot1", goal)).accepted
-        env = await stack.plans["robot1"].recv(30)
+        env = await stack.plans["robot1"].recv(60)
         assert env.msg.goal_id == "past-phantom"
         pts = np.asarray(env.msg.points)
         closest = float(np.hypot(*(pts - PHANTOM).T).min())
@@ -203,6 +211,8 @@ async def test_a_real_planner_plans_round_a_robot_only_the_bus_shows(bus: Bus, p
         assert final.state is NavState.SUCCEEDED, final
         assert stack.watch["robot1"].collisions == 0
     finally:
+        if announcer is not None:
+            announcer.cancel()
         codes = stack.stop()
     assert all(c in (0, -15) for c in codes), codes
 
