@@ -86,6 +86,29 @@ class TestLayer:
         stale = RobotsLayer(cm, p).costs([OtherRobot("robot2", -2.0, -1.0, plan)])  # 0.8 m off its plan
         assert np.array_equal(stale, RobotsLayer(cm, p).costs([OtherRobot("robot2", -2.0, -1.0)]))
 
+    def test_the_band_equals_every_cell_of_its_window_against_every_point(self) -> None:
+        """The band's per-point squares give the values of the plain rule (each cell of the window
+        round the stretch: the largest weight of the points closer than `reach`), edges of the map
+        included."""
+        cm = _costmap()
+        layer = RobotsLayer(cm)
+        rng = np.random.default_rng(3)
+        reach = 0.44
+        for _ in range(60):
+            x, y = rng.uniform(-4.7, 3.9), rng.uniform(-3.6, 3.6)
+            heading, length = rng.uniform(-math.pi, math.pi), rng.uniform(0.1, 1.5)
+            s = np.arange(0.0, length, cm.resolution)
+            pts = np.column_stack([x + np.cos(heading) * s, y + np.sin(heading) * s])
+            weights = 120.0 * (1.0 - s / 1.5)
+            out = np.zeros((cm.height, cm.width), dtype=np.uint8)
+            layer._stamp(out, pts, reach, weights)
+            rows, cols = np.mgrid[0 : cm.height, 0 : cm.width]
+            cx = cm.origin[0] + (cols + 0.5) * cm.resolution
+            cy = cm.origin[1] + (rows + 0.5) * cm.resolution
+            d = np.hypot(cx[..., None] - pts[:, 0], cy[..., None] - pts[:, 1])
+            expected = np.where(d < reach, weights, 0.0).max(axis=2).astype(np.uint8)
+            assert np.array_equal(out, expected)
+
     def test_plan_ahead(self) -> None:
         plan = np.asarray([(0.0, 0.0), (1.0, 0.0), (1.0, 1.0)])
         pts, s = plan_ahead(plan, (0.5, 0.0), horizon=1.0, max_offset=0.5, step=0.25)

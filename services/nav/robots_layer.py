@@ -113,6 +113,13 @@ class RobotsLayer:
     def _stamp(self, out: U8, xy: F64, reach: float, weights: F64 | None = None) -> None:
         """out = max(out, cost) over the cells within `reach` [m] of the points `xy` (n, 2): with
         `weights`, each point's weight (the plan band); without, a footprint's inflation cost."""
+        if weights is None:
+            self._stamp_footprint(out, xy, reach)
+        else:
+            self._stamp_band(out, xy, reach, weights)
+
+    def _stamp_footprint(self, out: U8, xy: F64, reach: float) -> None:
+        """The footprint: every cell of the window around the points against every point."""
         cm = self.costmap
         n = math.ceil(reach / cm.resolution) + 1
         r0, c0 = cm.cell_of(float(xy[:, 0].min()), float(xy[:, 1].min()))
@@ -125,9 +132,27 @@ class RobotsLayer:
         cx = cm.origin[0] + (np.arange(c0, c1 + 1) + 0.5) * cm.resolution
         cy = cm.origin[1] + (np.arange(r0, r1 + 1) + 0.5) * cm.resolution
         d = np.hypot(cx[None, :, None] - xy[None, None, :, 0], cy[:, None, None] - xy[None, None, :, 1])
-        if weights is None:
-            best = np.where(d <= reach, self._footprint_cost(d - self.params.footprint_radius), 0.0).max(axis=2)
-        else:
-            best = np.where(d < reach, weights, 0.0).max(axis=2)
+        best = np.where(d <= reach, self._footprint_cost(d - self.params.footprint_radius), 0.0).max(axis=2)
         window = out[r0 : r1 + 1, c0 : c1 + 1]
         np.maximum(window, np.minimum(best, float(INSCRIBED)).astype(np.uint8), out=window)
+
+    def _stamp_band(self, out: U8, xy: F64, reach: float, weights: F64) -> None:
+        """The plan band: each point against the square of cells around it only (a cell outside
+        it is farther than `reach`), the weights going in truncated, which keeps the maximum's
+        order: the same cells and values as every cell of the window against every point, with
+        fewer pairs (9,261 against 18,081 for a 1 m stretch along an axis, about 25,700 diagonally)."""
+        cm = self.costmap
+        n = math.ceil(reach / cm.resolution) + 1
+        off = np.arange(-n, n + 1)
+        row0 = np.floor((xy[:, 1] - cm.origin[1]) / cm.resolution).astype(np.intp)
+        col0 = np.floor((xy[:, 0] - cm.origin[0]) / cm.resolution).astype(np.intp)
+        rows = row0[:, None, None] + off[None, :, None]
+        cols = col0[:, None, None] + off[None, None, :]
+        cx = cm.origin[0] + (cols + 0.5) * cm.resolution
+        cy = cm.origin[1] + (rows + 0.5) * cm.resolution
+        near = np.hypot(cx - xy[:, 0, None, None], cy - xy[:, 1, None, None]) < reach
+        if row0.min() < n or row0.max() >= cm.height - n or col0.min() < n or col0.max() >= cm.width - n:
+            near &= (rows >= 0) & (rows < cm.height) & (cols >= 0) & (cols < cm.width)
+        rr, cc = np.broadcast_arrays(rows, cols)
+        cost = np.broadcast_to(np.minimum(weights, float(INSCRIBED)).astype(np.uint8)[:, None, None], near.shape)
+        np.maximum.at(out, (rr[near], cc[near]), cost[near])
