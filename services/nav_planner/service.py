@@ -177,6 +177,7 @@ class NavPlannerService:
         self.robots_layer = RobotsLayer(self.nav.costmap, nav_params.robots_layer_params(section))
         self.others: tuple[StampedHistory[RobotPose], StampedHistory[NavPlan], StampedHistory[NavStatus]] | None = None
         self._others_seen: tuple[object, ...] | None = None  # what the layer was last drawn from
+        self._plan_points: dict[str, tuple[NavPlan, np.ndarray]] = {}  # robot -> its plan and the plan's points
 
     def _retune(self, section: BaseModel) -> None:
         """A live parameter changed (param/set): the navigator and follower read it from their next tick."""
@@ -467,6 +468,15 @@ class NavPlannerService:
             others.append((name, pose, plan))
         return others
 
+    def _points_of(self, robot: str, plan: NavPlan | None) -> np.ndarray | None:
+        """A plan's points as an array, converted once per plan (the layer is redrawn at 10 Hz)."""
+        if plan is None or not plan.points:
+            return None
+        kept = self._plan_points.get(robot)
+        if kept is None or kept[0] is not plan:
+            kept = self._plan_points[robot] = (plan, np.asarray(plan.points, dtype=np.float64))
+        return kept[1]
+
     def _update_robots_layer(self, now: float) -> None:
         """Redraw the other robots' layer when one of them moved or its plan changed."""
         others = self._other_robots(now) if self.robots_layer.params.enabled else []
@@ -474,10 +484,7 @@ class NavPlannerService:
         if seen == self._others_seen:
             return
         self._others_seen = seen
-        robots = [
-            OtherRobot(name, pose.x, pose.y, np.asarray(plan.points, dtype=np.float64) if plan and plan.points else None)
-            for name, pose, plan in others
-        ]
+        robots = [OtherRobot(name, pose.x, pose.y, self._points_of(name, plan)) for name, pose, plan in others]
         self.nav.costmap.set_robots(self.robots_layer.costs(robots))
 
     def tick(self, now: float) -> None:
