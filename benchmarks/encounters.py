@@ -8,7 +8,9 @@ Run: `.venv/bin/python -m benchmarks.encounters OUT [OUT ...]` with `auro up --o
 - robot-robot close passes: episodes in which two robots' centres came closer than `--near`
   (0.5 m by default: a gap of about 0.1 to 0.2 m between the bodies), ending once they are
   `--near` + 0.1 m apart again, and the closest centre distance of the run (truth.jsonl, 10 Hz);
-- recoveries started by the nav planners (their log lines `recovery N/M: ...`) and goals aborted;
+- recoveries started by the nav planners (their log lines `recovery N/M: ...`, and `recovery N:
+  back out` for the back-out when wedged) and goals aborted, from every log of the run (a
+  composed run's nav planners log into their robot's process log);
 - standing robot-seconds: 0.1 s truth intervals in which a robot moved less than 5 mm and turned
   less than 0.01 rad, summed over robots (waiting at home and for a blocked path alike).
 """
@@ -26,8 +28,9 @@ from pathlib import Path
 
 from bus_schema.angles import wrap
 
-RECOVERY = re.compile(r"recovery \d+/\d+")
+RECOVERY = re.compile(r"recovery \d+(?:/\d+)?: ")  # a tree's `recovery N/M: spin (...)`, a back-out's `recovery N: back out`
 ABORTED = re.compile(r"goal \S+ ABORTED")
+NAV_PLANNER = "logger=auro.nav_planner"  # its lines, in its own log or in a composed process's
 
 
 @dataclass(frozen=True)
@@ -73,10 +76,11 @@ def analyse(folder: Path, near: float = 0.5) -> Encounters:
                         standing += rec["t"] - last_t
             last, last_t = poses, rec["t"]
     recoveries = aborted = 0
-    for log in sorted((folder / "logs").glob("nav_planner-*.log")):
-        text = log.read_text(encoding="utf-8", errors="replace")
-        recoveries += len(RECOVERY.findall(text))
-        aborted += len(ABORTED.findall(text))
+    for log in sorted((folder / "logs").glob("*.log")):
+        for line in log.read_text(encoding="utf-8", errors="replace").splitlines():
+            if NAV_PLANNER in line:
+                recoveries += bool(RECOVERY.search(line))
+                aborted += bool(ABORTED.search(line))
     return Encounters(
         folder.name, int(summary.get("score", 0)), int(referee.get("contacts", 0)),
         float(referee.get("worst_clearance_m", math.nan)), passes, closest, recoveries, aborted, standing,

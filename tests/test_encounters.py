@@ -23,8 +23,13 @@ def _run(tmp_path: Path) -> Path:
         lines.append({"k": "poses", "t": round(0.1 * (i + 1), 1), "p": [[0.0, 0.0, 0.0], [x, 0.0, 0.0]]})
     lines.append({"k": "end", "t": 1.1})
     (folder / "truth.jsonl").write_text("\n".join(json.dumps(r) for r in lines) + "\n", encoding="utf-8")
-    log = "x | recovery 1/6: spin (blocked)\nx | recovery 2/6: wait (blocked)\nx | goal g1 ABORTED FAILED_TO_MAKE_PROGRESS\n"
+    nav = "service=nav_planner robot=robot1 logger=auro.nav_planner |"
+    log = f"{nav} recovery 1/6: spin (blocked)\n{nav} goal g1 ABORTED FAILED_TO_MAKE_PROGRESS\n"
     (folder / "logs" / "nav_planner-robot1.log").write_text(log, encoding="utf-8")
+    # A composed process's log: its nav planner's lines count, its controller's do not.
+    composed = ("service=robot2 logger=auro.nav_planner | recovery 1: back out 0.15 m (no room to turn)\n"
+                "service=robot2 logger=auro.controller | recovery 3/6: spin (a controller line)\n")  # fmt: skip
+    (folder / "logs" / "robot2.log").write_text(composed, encoding="utf-8")
     return folder
 
 
