@@ -101,7 +101,7 @@ class TestLayer:
             pts = np.column_stack([x + np.cos(heading) * s, y + np.sin(heading) * s])
             weights = 120.0 * (1.0 - s / 1.5)
             out = np.zeros((cm.height, cm.width), dtype=np.uint8)
-            layer._stamp(out, pts, reach, weights)
+            layer._stamp_band(out, pts, reach, weights)
             rows, cols = np.mgrid[0 : cm.height, 0 : cm.width]
             cx = cm.origin[0] + (cols + 0.5) * cm.resolution
             cy = cm.origin[1] + (rows + 0.5) * cm.resolution

@@ -48,6 +48,15 @@ class CostmapParams:
         return self.robot_radius + self.planning_margin
 
 
+def inflation_cost(d: F64, p: CostmapParams) -> F64:
+    """Nav2's inflation cost of cells at distance `d` [m] from an obstacle (elementwise, float):
+    INSCRIBED within the inscribed radius, 252 * exp(-k * (d - r)) out to the inflation radius,
+    0 beyond."""
+    decay = MAX_NON_LETHAL * np.exp(-p.cost_scaling_factor * np.maximum(d - p.inscribed_radius, 0.0))
+    cost = np.where(d <= p.inflation_radius, decay, 0.0)
+    return np.asarray(np.where(d < p.inscribed_radius, INSCRIBED, cost))
+
+
 class Costmap:
     """Layered costmap over an occupancy grid (unknown cells count as lethal)."""
 
@@ -197,14 +206,11 @@ class Costmap:
         """The other robots' layer (`robots_layer.RobotsLayer.costs`: a cost per cell, never
         lethal): a cell costs at least its value there. Collision checks (clearance) are not
         affected. Only the cells whose layer value changed are recomputed."""
-        if np.array_equal(layer, self.robots):
+        changed = layer != self.robots
+        if not changed.any():
             return
-        rows, cols = np.nonzero(layer != self.robots)
         self.robots = layer
-        w = (slice(int(rows.min()), int(rows.max()) + 1), slice(int(cols.min()), int(cols.max()) + 1))
-        cost = self.cost.copy()
-        cost[w] = self._costs(self.clearance[w], self.lethal[w], self._keep_out_mask[w], self.robots[w])
-        self.cost = cost
+        self._recost(changed, 0)
         self.version += 1
 
     def clear_obstacles(self) -> None:
@@ -246,22 +252,22 @@ class Costmap:
         if changed is None:
             self.cost = self._costs(self.clearance, self.lethal, self._keep_out_mask, self.robots)
         else:
-            rows, cols = np.nonzero(changed)
-            m = math.ceil(p.inflation_radius / self.resolution) + 2
-            r0, r1 = max(int(rows.min()) - m, 0), min(int(rows.max()) + m + 1, self.height)
-            c0, c1 = max(int(cols.min()) - m, 0), min(int(cols.max()) + m + 1, self.width)
-            cost = self.cost.copy()
-            w = (slice(r0, r1), slice(c0, c1))
-            cost[w] = self._costs(self.clearance[w], self.lethal[w], self._keep_out_mask[w], self.robots[w])
-            self.cost = cost
+            self._recost(changed, math.ceil(p.inflation_radius / self.resolution) + 2)
         self.version += 1
+
+    def _recost(self, changed: B, margin: int) -> None:
+        """Recompute the costs within `margin` cells of the bounding box of the `changed` cells."""
+        rows, cols = np.nonzero(changed)
+        r0, r1 = max(int(rows.min()) - margin, 0), min(int(rows.max()) + margin + 1, self.height)
+        c0, c1 = max(int(cols.min()) - margin, 0), min(int(cols.max()) + margin + 1, self.width)
+        cost = self.cost.copy()
+        w = (slice(r0, r1), slice(c0, c1))
+        cost[w] = self._costs(self.clearance[w], self.lethal[w], self._keep_out_mask[w], self.robots[w])
+        self.cost = cost
 
     def _costs(self, d: F64, lethal: B, keep_out: B, robots: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint8]:
         """Nav2's costs of cells with clearance `d` [m] (elementwise), raised to the robots layer's."""
-        p = self.params
-        decay = MAX_NON_LETHAL * np.exp(-p.cost_scaling_factor * np.maximum(d - p.inscribed_radius, 0.0))
-        cost = np.where(d <= p.inflation_radius, decay, 0.0)
-        cost = np.where(d < p.inscribed_radius, INSCRIBED, cost)
+        cost = inflation_cost(d, self.params)
         cost = np.where(keep_out & (cost < KEEP_OUT), KEEP_OUT, cost)
         cost = np.maximum(cost, robots)
         cost = np.where(lethal, LETHAL, cost)

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from services.nav.costmap import INSCRIBED, MAX_NON_LETHAL, Costmap
+from services.nav.costmap import INSCRIBED, MAX_NON_LETHAL, Costmap, inflation_cost
 
 F64 = npt.NDArray[np.float64]
 U8 = npt.NDArray[np.uint8]
@@ -96,30 +96,17 @@ class RobotsLayer:
         band = r + cp.inscribed_radius  # the two bodies overlap when the centres are closer than this
         plan_cost = float(min(max(p.plan_cost, 0), MAX_NON_LETHAL))
         for other in others:
-            self._stamp(out, np.asarray([(other.x, other.y)]), reach)
+            self._stamp_footprint(out, np.asarray([(other.x, other.y)]), reach)
             pts, s = plan_ahead(other.plan, (other.x, other.y), horizon=p.plan_horizon, max_offset=p.plan_max_offset,
                                 step=cm.resolution)  # fmt: skip
             if len(pts) and plan_cost > 0.0:
-                self._stamp(out, pts, band, plan_cost * (1.0 - s / p.plan_horizon))
+                self._stamp_band(out, pts, band, plan_cost * (1.0 - s / p.plan_horizon))
         return out
 
-    def _footprint_cost(self, d: F64) -> F64:
-        """Nav2's inflation cost at distance `d` [m] from an obstacle's edge (never LETHAL)."""
-        cp = self.costmap.params
-        decay = MAX_NON_LETHAL * np.exp(-cp.cost_scaling_factor * np.maximum(d - cp.inscribed_radius, 0.0))
-        cost = np.where(d <= cp.inflation_radius, decay, 0.0)
-        return np.asarray(np.where(d < cp.inscribed_radius, float(INSCRIBED), cost))
-
-    def _stamp(self, out: U8, xy: F64, reach: float, weights: F64 | None = None) -> None:
-        """out = max(out, cost) over the cells within `reach` [m] of the points `xy` (n, 2): with
-        `weights`, each point's weight (the plan band); without, a footprint's inflation cost."""
-        if weights is None:
-            self._stamp_footprint(out, xy, reach)
-        else:
-            self._stamp_band(out, xy, reach, weights)
-
     def _stamp_footprint(self, out: U8, xy: F64, reach: float) -> None:
-        """The footprint: every cell of the window around the points against every point."""
+        """out = max(out, cost) over the cells within `reach` [m] of the points `xy` (n, 2), the
+        cost being a footprint's inflation (Nav2's, from the disc's edge): every cell of the window
+        around the points against every point."""
         cm = self.costmap
         n = math.ceil(reach / cm.resolution) + 1
         r0, c0 = cm.cell_of(float(xy[:, 0].min()), float(xy[:, 1].min()))
@@ -132,15 +119,17 @@ class RobotsLayer:
         cx = cm.origin[0] + (np.arange(c0, c1 + 1) + 0.5) * cm.resolution
         cy = cm.origin[1] + (np.arange(r0, r1 + 1) + 0.5) * cm.resolution
         d = np.hypot(cx[None, :, None] - xy[None, None, :, 0], cy[:, None, None] - xy[None, None, :, 1])
-        best = np.where(d <= reach, self._footprint_cost(d - self.params.footprint_radius), 0.0).max(axis=2)
+        best = np.where(d <= reach, inflation_cost(d - self.params.footprint_radius, self.costmap.params), 0.0).max(axis=2)
         window = out[r0 : r1 + 1, c0 : c1 + 1]
         np.maximum(window, np.minimum(best, float(INSCRIBED)).astype(np.uint8), out=window)
 
     def _stamp_band(self, out: U8, xy: F64, reach: float, weights: F64) -> None:
-        """The plan band: each point against the square of cells around it only (a cell outside
-        it is farther than `reach`), the weights going in truncated, which keeps the maximum's
-        order: the same cells and values as every cell of the window against every point, with
-        fewer pairs (9,261 against 18,081 for a 1 m stretch along an axis, about 25,700 diagonally)."""
+        """out = max(out, weight) over the cells within `reach` [m] of the points `xy` (n, 2), each
+        point with its weight (the plan band). Each point is measured against the square of cells
+        around it only (a cell outside it is farther than `reach`), the weights going in truncated,
+        which keeps the maximum's order: the same cells and values as every cell of the window
+        against every point, with fewer pairs (9,261 against 18,081 for a 1 m stretch along an
+        axis, about 25,700 diagonally)."""
         cm = self.costmap
         n = math.ceil(reach / cm.resolution) + 1
         off = np.arange(-n, n + 1)

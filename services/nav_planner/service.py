@@ -258,7 +258,7 @@ class NavPlannerService:
             goal.goal_id, goal.x, goal.y, goal.yaw, goal.xy_tolerance, goal.yaw_tolerance, goal.time_limit,
             tuple((k.x, k.y, k.radius) for k in goal.keep_out), behaviour=goal.behaviour,
         )  # fmt: skip
-        return self._submit(spec, goal.stamp, goal.behaviour)
+        return self._submit(spec, goal.stamp)
 
     async def on_through_poses(self, goal: NavThroughPoses) -> NavGoalResponse:
         """NavigateThroughPoses: the last pose is the goal, the ones before it its waypoints."""
@@ -268,9 +268,9 @@ class NavPlannerService:
             tuple((k.x, k.y, k.radius) for k in goal.keep_out), via=tuple((w.x, w.y) for w in goal.poses[:-1]),
             through_poses=True, behaviour=goal.behaviour,
         )  # fmt: skip
-        return self._submit(spec, goal.stamp, goal.behaviour)
+        return self._submit(spec, goal.stamp)
 
-    def _submit(self, spec: GoalSpec, stamp: float | None, behaviour: str) -> NavGoalResponse:
+    def _submit(self, spec: GoalSpec, stamp: float | None) -> NavGoalResponse:
         # The answer depends on the map alone, so it need not wait for this loop's tick at the stamp.
         counted_from = self._counted_from(stamp)
         reason = self.nav.refusal(spec)
@@ -281,7 +281,7 @@ class NavPlannerService:
         yaw = "any" if spec.yaw is None else f"{spec.yaw:.2f}"
         via = f" through {len(spec.via)} waypoints" if spec.via else ""
         log.info("goal %s accepted: (%.2f, %.2f) yaw %s%s, tolerance %.2f m %s", spec.goal_id, spec.x, spec.y, yaw, via,
-                 spec.xy_tolerance, behaviour)  # fmt: skip
+                 spec.xy_tolerance, spec.behaviour)  # fmt: skip
         return NavGoalResponse(goal_id=spec.goal_id, accepted=True)
 
     def on_behaviour(self, kind: str, request: NavBehaviourRequest) -> NavGoalResponse:
