@@ -28,7 +28,7 @@ from bus_schema.messages import Clock, EStop, EStopState
 from bus_schema.world import occupancy_grid, robot_ids
 from bus_schema.zconfig import DEFAULT_PORT, env_namespace, mission_client
 from bus_schema.zconfig import port as _port
-from deploy import bag, bagger, compose, hosts, introspect, procfile, referee, replay, up_args
+from deploy import bag, bagger, compose, hosts, introspect, procfile, referee, replay, sched, up_args
 from deploy import params as params_file
 from deploy.argtypes import positive_seconds as _positive_seconds
 from deploy.argtypes import word
@@ -179,6 +179,10 @@ def cmd_up(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     clean_outputs(out)
     console = Console() if sys.stdout.isatty() else None
     _setup_cli_logging(console, out / "logs" / "runner.log")
+    # Before anything starts: every process of the mission inherits this thread's policy.
+    refused = sched.apply(getattr(args, "sched", "batch"))
+    if refused:
+        log.warning("--sched %s: %s; running under the policy this process has", args.sched, refused)
     for spec in missing:
         log.warning("not available yet, running without %s: module %s cannot be found", spec.name, spec.module)
 

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from bus_schema import world
-from deploy import referee
+from deploy import referee, sched
 from deploy.progress import MissionMonitor
 from deploy.provenance import git_state
 from deploy.runner import RunResult
@@ -72,6 +72,7 @@ def build_summary(
         "lidar_noise": _or_default(getattr(args, "lidar_noise", None), world.DEFAULT_LIDAR_NOISE),
         "lockstep": args.lockstep,
         "compose": getattr(args, "compose", False),
+        "sched": sched.current(),  # the policy the mission ran under (`auro up --sched`)
         "sim_seconds": round(sim_seconds, 4),
         "wall_seconds": round(wall, 3),
         "real_time_factor": round(sim_seconds / wall, 4) if wall > 0 else 0.0,

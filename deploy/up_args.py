@@ -10,7 +10,7 @@ from pathlib import Path
 from bus_schema.world import DEFAULT_LIDAR_NOISE, DEFAULT_STRATEGY, DEFAULT_WHEEL_ACCELERATION, MAX_ROBOTS
 from bus_schema.zconfig import DEFAULT_PORT, port
 from deploy import argtypes as a
-from deploy import procfile
+from deploy import procfile, sched
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -53,6 +53,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="run each robot's controller, pose and nav planner in one process, and the light services in one "
         "(deploy/compose.py); default: one process per service",
+    )
+    p.add_argument(
+        "--sched",
+        choices=sched.POLICIES,
+        default="batch",
+        help="CPU scheduling policy of every process the mission starts: batch (Linux SCHED_BATCH: no wake-up "
+        "preemption, fewer context switches) or normal (default %(default)s)",
     )
     p.add_argument("--params", type=Path, metavar="FILE", help="parameters file (see `auro params`); default: built in")
     p.add_argument("--port", type=port, default=DEFAULT_PORT, help="router port on 127.0.0.1 (default %(default)s)")
