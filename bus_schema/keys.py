@@ -168,6 +168,7 @@ def alive_pace_input(participant: str) -> str:
 ALL = "**"
 ALL_ALIVE = "alive/*"
 ALL_PACE = "pace/*"
+ALL_CMD_VEL = "*/cmd_vel"
 ALL_PACE_ALIVE = "alive/pace/*"
 ALL_PACE_INPUT_ALIVE = "alive/pace_input/*"
 ALL_POSES = "*/pose"
@@ -235,7 +236,7 @@ def _validate() -> None:
         SVC_ITEM_ASSESSMENT, SVC_RANDOM_GOAL, pace("controller-robot1"), alive("nav_planner-robot1"),
         alive_pace("nav_planner-robot1"), alive_pace_input("pose-robot1"), ALL, ALL_ALIVE, ALL_PACE, ALL_PACE_ALIVE,
         ALL_PACE_INPUT_ALIVE, ALL_POSES, ALL_POSES_10HZ,
-        ALL_STATES, ALL_SCANS, ALL_ITEMS, ALL_CAMERAS, ALL_PLANS, ALL_NAV_STATUS,
+        ALL_CMD_VEL, ALL_STATES, ALL_SCANS, ALL_ITEMS, ALL_CAMERAS, ALL_PLANS, ALL_NAV_STATUS,
         WORLD_ITEMS, WORLD_COVERAGE, ALL_FLEET_STATES,
     ]  # fmt: skip
     per_robot = (

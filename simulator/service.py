@@ -287,25 +287,31 @@ class Every:
 
 
 class OrderedInbox:
-    """cmd_vel and pace acks through ONE zenoh subscriber, so they keep their send order.
+    """cmd_vel and pace acks reach the event loop in their send order.
 
     A command and the pace ack a driver sends right after it must reach the event loop in that
-    order, or the clock would step past the command's stamp before applying it. One subscription
-    on `*/*` (remote origin only: not our own odom, scans and truth), handed over on zenoh's
-    thread in arrival order (`Bus.hand_over`), keeps it; other keys that match are discarded by
-    name before any decoding.
+    order, or the clock would step past the command's stamp before applying it. Both travel one
+    link (driver -> router -> simulator) in order, and both subscriptions (`*/cmd_vel`, `pace/*`,
+    remote origin only) are handed over on zenoh's receiving thread (`Bus.hand_over`), which runs
+    the callbacks of one sample after another, into the one queue the loop drains: the send
+    order holds. (One subscription on `*/*` kept it too, but also received every robot's 50 Hz
+    pose and the world model's items, 160 samples per sim second with 3 robots, only to drop them.)
     """
 
     def __init__(self, bus: Bus, sim: Simulation, acks: dict[str, float], wake: asyncio.Event) -> None:
         self.bus, self.sim, self.acks, self.wake = bus, sim, acks, wake
         self._robots = set(sim.robot_ids)
         # Handed over on zenoh's thread in arrival order, one loop wake-up per burst.
-        handler = bus.hand_over(self._on_payload)
-        self._sub = bus.session.declare_subscriber(bus.key("*/*"), handler, allowed_origin=zenoh.Locality.REMOTE)
+        remote = zenoh.Locality.REMOTE
+        self._subs = [
+            bus.session.declare_subscriber(bus.key(pattern), bus.hand_over(self._on_payload), allowed_origin=remote)
+            for pattern in (keys.ALL_CMD_VEL, keys.ALL_PACE)
+        ]
 
     def close(self) -> None:
-        with contextlib.suppress(Exception):
-            self._sub.undeclare()  # type: ignore[no-untyped-call]
+        for sub in self._subs:
+            with contextlib.suppress(Exception):
+                sub.undeclare()  # type: ignore[no-untyped-call]
 
     def _on_payload(self, key: str, payload: bytes) -> None:
         rel = keys.relative(key, self.bus.namespace)
