@@ -1,7 +1,8 @@
 """Navigation costs on the arena map: global planning per query (p50 / p99 over random start/goal
 pairs, cold = costmap changed so the graph and the Dijkstra tree are rebuilt, warm = same goal
 again), the 20 Hz control tick, the obstacle-layer update per scan, the same update against the full
-recompute it replaced (one run, the same scans, alternating) and the localiser per scan.
+recompute it replaced (one run, the same scans, alternating), the other robots' layer per redraw
+against its previous plan band (the same robots, alternating) and the localiser per scan.
 
 `.venv/bin/python -m benchmarks.nav [--queries N] [--seed S]`
 """
@@ -22,6 +23,7 @@ from services.nav.localiser import Localiser
 from services.nav.navigator import GoalSpec, Navigator
 from services.nav.planner import Planner
 from services.nav.raycast import raycast, scan_angles
+from services.nav.robots_layer import F64, U8, OtherRobot, RobotsLayer
 
 
 def free_point(cm: Costmap, rng: np.random.Generator) -> tuple[float, float]:
@@ -134,6 +136,54 @@ def bench_obstacle_layer(scans: int) -> None:
     print(f"  median ratio full / windowed {old / cur:.2f}; costs and clearance equal after every scan: {equal}")
 
 
+class PairsBand(RobotsLayer):
+    """The plan band's previous rasterisation: each point against the square of cells round it,
+    scattered into the layer with `np.maximum.at`, distances by `hypot`."""
+
+    def _stamp_band(self, out: U8, xy: F64, reach: float, weights: F64) -> None:
+        cm = self.costmap
+        n = math.ceil(reach / cm.resolution) + 1
+        off = np.arange(-n, n + 1)
+        row0, col0 = cm.cells_of(xy)
+        rows = row0[:, None, None] + off[None, :, None]
+        cols = col0[:, None, None] + off[None, None, :]
+        cx = cm.origin[0] + (cols + 0.5) * cm.resolution
+        cy = cm.origin[1] + (rows + 0.5) * cm.resolution
+        near = np.hypot(cx - xy[:, 0, None, None], cy - xy[:, 1, None, None]) < reach
+        near &= (rows >= 0) & (rows < cm.height) & (cols >= 0) & (cols < cm.width)
+        rr, cc = np.broadcast_arrays(rows, cols)
+        cost = np.broadcast_to(np.minimum(weights, float(INSCRIBED)).astype(np.uint8)[:, None, None], near.shape)
+        np.maximum.at(out, (rr[near], cc[near]), cost[near])
+
+
+def bench_robots_layer(redraws: int, rng: np.random.Generator) -> None:
+    """Two other robots, each at a random free place with a random 1.5 m plan ahead of it: the
+    other robots' layer drawn by the current band and by the previous one (PairsBand), in
+    alternating order; the two layers are compared after every redraw."""
+    cm = Costmap(world.occupancy_grid())
+    layers = {"current": RobotsLayer(cm), "pairs": PairsBand(cm)}
+    times: dict[str, list[float]] = {name: [] for name in layers}
+    equal = True
+    for k in range(redraws):
+        others = []
+        for name in ("robot2", "robot3"):
+            x, y = free_point(cm, rng)
+            heading = rng.uniform(-math.pi, math.pi)
+            s = np.linspace(0.0, 1.5, 16)
+            plan = np.column_stack([x + np.cos(heading) * s, y + np.sin(heading) * s])
+            others.append(OtherRobot(name, x, y, plan))
+        drawn = {}
+        for name in sorted(layers, reverse=k % 2 == 1):
+            t0 = time.perf_counter()
+            drawn[name] = layers[name].costs(others)
+            times[name].append(time.perf_counter() - t0)
+        equal = equal and bool(np.array_equal(drawn["current"], drawn["pairs"]))
+    cur, old = np.median(times["current"]), np.median(times["pairs"])
+    print(f"robots layer per redraw, previous band ({redraws}):  {pct(times['pairs'])}")
+    print(f"robots layer per redraw, current band ({redraws}):   {pct(times['current'])}")
+    print(f"  median ratio previous / current {old / cur:.2f}; layers equal after every redraw: {equal}")
+
+
 def bench_localiser(rng: np.random.Generator) -> None:
     grid = world.occupancy_grid()
     angles = scan_angles()
@@ -156,12 +206,14 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.nav", description=__doc__)
     parser.add_argument("--queries", type=int, default=300, help="random start/goal pairs")
     parser.add_argument("--scans", type=int, default=300, help="scans of the moving-obstacle comparison")
+    parser.add_argument("--redraws", type=int, default=300, help="redraws of the robots-layer comparison")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     rng = np.random.default_rng(args.seed)
     bench_planner(args.queries, rng)
     bench_control()
     bench_obstacle_layer(args.scans)
+    bench_robots_layer(args.redraws, rng)
     bench_localiser(rng)
     return 0
 

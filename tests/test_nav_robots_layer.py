@@ -109,6 +109,26 @@ class TestLayer:
             expected = np.where(d < reach, weights, 0.0).max(axis=2).astype(np.uint8)
             assert np.array_equal(out, expected)
 
+    def test_the_band_decides_pairs_at_the_reach_itself_as_the_plain_rule(self) -> None:
+        """Points on cell centres and a reach of whole cells put many cell centres at the reach
+        itself, where squared distances and `hypot` may round apart: the band must decide them as
+        `hypot(dx, dy) < reach` does."""
+        cm = _costmap()
+        layer = RobotsLayer(cm)
+        rows, cols = np.mgrid[0 : cm.height, 0 : cm.width]
+        cx = cm.origin[0] + (cols + 0.5) * cm.resolution
+        cy = cm.origin[1] + (rows + 0.5) * cm.resolution
+        for reach_cells, (row, col) in ((5, (40, 50)), (8, (70, 90)), (3, (0, 0))):
+            reach = reach_cells * cm.resolution
+            pts = np.asarray([cm.centre_of(row, col + k) for k in range(6)])
+            weights = np.linspace(120.0, 20.0, len(pts))
+            out = np.zeros((cm.height, cm.width), dtype=np.uint8)
+            layer._stamp_band(out, pts, reach, weights)
+            d = np.hypot(cx[..., None] - pts[:, 0], cy[..., None] - pts[:, 1])
+            expected = np.where(d < reach, weights, 0.0).max(axis=2).astype(np.uint8)
+            assert np.isclose(d, reach, rtol=1e-9, atol=0.0).any()  # the case this test is about
+            assert np.array_equal(out, expected)
+
     def test_plan_ahead(self) -> None:
         plan = np.asarray([(0.0, 0.0), (1.0, 0.0), (1.0, 1.0)])
         pts, s = plan_ahead(plan, (0.5, 0.0), horizon=1.0, max_offset=0.5, step=0.25)

@@ -125,23 +125,27 @@ class RobotsLayer:
 
     def _stamp_band(self, out: U8, xy: F64, reach: float, weights: F64) -> None:
         """out = max(out, weight) over the cells within `reach` [m] of the points `xy` (n, 2), each
-        point with its weight (the plan band). Each point is measured against the square of cells
-        around it only (a cell outside it is farther than `reach`), the weights going in truncated,
-        which keeps the maximum's order: the same cells and values as every cell of the window
-        against every point, with fewer pairs (9,261 against 18,081 for a 1 m stretch along an
-        axis, about 25,700 diagonally)."""
+        point with its weight (the plan band): every cell of the window round the points against
+        every point, the weights going in truncated, which keeps the maximum's order. Distances are
+        compared squared, from the per-row and per-column offsets (no square root per pair); a pair
+        within a relative 1e-9 of `reach` is decided by `hypot` as the plain rule does, so the cells
+        and values are those of `hypot(dx, dy) < reach` exactly."""
         cm = self.costmap
         n = math.ceil(reach / cm.resolution) + 1
-        off = np.arange(-n, n + 1)
-        row0 = np.floor((xy[:, 1] - cm.origin[1]) / cm.resolution).astype(np.intp)
-        col0 = np.floor((xy[:, 0] - cm.origin[0]) / cm.resolution).astype(np.intp)
-        rows = row0[:, None, None] + off[None, :, None]
-        cols = col0[:, None, None] + off[None, None, :]
-        cx = cm.origin[0] + (cols + 0.5) * cm.resolution
-        cy = cm.origin[1] + (rows + 0.5) * cm.resolution
-        near = np.hypot(cx - xy[:, 0, None, None], cy - xy[:, 1, None, None]) < reach
-        if row0.min() < n or row0.max() >= cm.height - n or col0.min() < n or col0.max() >= cm.width - n:
-            near &= (rows >= 0) & (rows < cm.height) & (cols >= 0) & (cols < cm.width)
-        rr, cc = np.broadcast_arrays(rows, cols)
-        cost = np.broadcast_to(np.minimum(weights, float(INSCRIBED)).astype(np.uint8)[:, None, None], near.shape)
-        np.maximum.at(out, (rr[near], cc[near]), cost[near])
+        rows, cols = cm.cells_of(xy)
+        r0, r1 = max(int(rows.min()) - n, 0), min(int(rows.max()) + n, cm.height - 1)
+        c0, c1 = max(int(cols.min()) - n, 0), min(int(cols.max()) + n, cm.width - 1)
+        if r0 > r1 or c0 > c1:
+            return
+        dx = cm.origin[0] + (np.arange(c0, c1 + 1) + 0.5) * cm.resolution - xy[:, 0, None]  # (points, cols)
+        dy = cm.origin[1] + (np.arange(r0, r1 + 1) + 0.5) * cm.resolution - xy[:, 1, None]  # (points, rows)
+        d2 = dy[:, :, None] ** 2 + dx[:, None, :] ** 2  # (points, rows, cols)
+        r2 = reach * reach
+        near = d2 < r2 * (1.0 - 1e-9)
+        p, i, j = np.nonzero(np.abs(d2 - r2) <= r2 * 1e-9)
+        if len(p):
+            near[p, i, j] = np.hypot(dx[p, j], dy[p, i]) < reach
+        w = np.minimum(weights, float(INSCRIBED)).astype(np.uint8)
+        best = np.where(near, w[:, None, None], np.uint8(0)).max(axis=0)
+        window = out[r0 : r1 + 1, c0 : c1 + 1]
+        np.maximum(window, best, out=window)
