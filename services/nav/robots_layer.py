@@ -142,8 +142,9 @@ class RobotsLayer:
         d2 = dy[:, :, None] ** 2 + dx[:, None, :] ** 2  # (points, rows, cols)
         r2 = reach * reach
         near = d2 < r2 * (1.0 - 1e-9)
-        p, i, j = np.nonzero(np.abs(d2 - r2) <= r2 * 1e-9)
-        if len(p):
+        edge = np.abs(d2 - r2) <= r2 * 1e-9
+        if edge.any():  # rare: a cell centre within rounding of the reach
+            p, i, j = np.nonzero(edge)
             near[p, i, j] = np.hypot(dx[p, j], dy[p, i]) < reach
         w = np.minimum(weights, float(INSCRIBED)).astype(np.uint8)
         best = np.where(near, w[:, None, None], np.uint8(0)).max(axis=0)
