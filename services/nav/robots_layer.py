@@ -103,25 +103,34 @@ class RobotsLayer:
                 self._stamp_band(out, pts, band, plan_cost * (1.0 - s / p.plan_horizon))
         return out
 
+    def _window(self, xy: F64, reach: float) -> tuple[tuple[slice, slice], F64, F64] | None:
+        """The cells within `reach` [m] of the bounding box of the points `xy` (n, 2), clipped to
+        the grid: (its row and column slices, the x of its columns' centres, the y of its rows'
+        centres) [m]; None when it lies off the grid."""
+        cm = self.costmap
+        n = math.ceil(reach / cm.resolution) + 1
+        rows, cols = cm.cells_of(xy)
+        r0, r1 = max(int(rows.min()) - n, 0), min(int(rows.max()) + n, cm.height - 1)
+        c0, c1 = max(int(cols.min()) - n, 0), min(int(cols.max()) + n, cm.width - 1)
+        if r0 > r1 or c0 > c1:
+            return None
+        cx = cm.origin[0] + (np.arange(c0, c1 + 1) + 0.5) * cm.resolution
+        cy = cm.origin[1] + (np.arange(r0, r1 + 1) + 0.5) * cm.resolution
+        return (slice(r0, r1 + 1), slice(c0, c1 + 1)), cx, cy
+
     def _stamp_footprint(self, out: U8, xy: F64, reach: float) -> None:
         """out = max(out, cost) over the cells within `reach` [m] of the points `xy` (n, 2), the
         cost being a footprint's inflation (Nav2's, from the disc's edge): every cell of the window
         around the points against every point."""
-        cm = self.costmap
-        n = math.ceil(reach / cm.resolution) + 1
-        r0, c0 = cm.cell_of(float(xy[:, 0].min()), float(xy[:, 1].min()))
-        r1, c1 = cm.cell_of(float(xy[:, 0].max()), float(xy[:, 1].max()))
-        r0, c0 = max(r0 - n, 0), max(c0 - n, 0)
-        r1, c1 = min(r1 + n, cm.height - 1), min(c1 + n, cm.width - 1)
-        if r0 > r1 or c0 > c1:
+        window = self._window(xy, reach)
+        if window is None:
             return
+        w, cx, cy = window
         # Cell centres by row and by column, against every point: (rows, cols, points).
-        cx = cm.origin[0] + (np.arange(c0, c1 + 1) + 0.5) * cm.resolution
-        cy = cm.origin[1] + (np.arange(r0, r1 + 1) + 0.5) * cm.resolution
         d = np.hypot(cx[None, :, None] - xy[None, None, :, 0], cy[:, None, None] - xy[None, None, :, 1])
         best = np.where(d <= reach, inflation_cost(d - self.params.footprint_radius, self.costmap.params), 0.0).max(axis=2)
-        window = out[r0 : r1 + 1, c0 : c1 + 1]
-        np.maximum(window, np.minimum(best, float(INSCRIBED)).astype(np.uint8), out=window)
+        view = out[w]
+        np.maximum(view, np.minimum(best, float(INSCRIBED)).astype(np.uint8), out=view)
 
     def _stamp_band(self, out: U8, xy: F64, reach: float, weights: F64) -> None:
         """out = max(out, weight) over the cells within `reach` [m] of the points `xy` (n, 2), each
@@ -130,15 +139,12 @@ class RobotsLayer:
         compared squared, from the per-row and per-column offsets (no square root per pair); a pair
         within a relative 1e-9 of `reach` is decided by `hypot` as the plain rule does, so the cells
         and values are those of `hypot(dx, dy) < reach` exactly."""
-        cm = self.costmap
-        n = math.ceil(reach / cm.resolution) + 1
-        rows, cols = cm.cells_of(xy)
-        r0, r1 = max(int(rows.min()) - n, 0), min(int(rows.max()) + n, cm.height - 1)
-        c0, c1 = max(int(cols.min()) - n, 0), min(int(cols.max()) + n, cm.width - 1)
-        if r0 > r1 or c0 > c1:
+        window = self._window(xy, reach)
+        if window is None:
             return
-        dx = cm.origin[0] + (np.arange(c0, c1 + 1) + 0.5) * cm.resolution - xy[:, 0, None]  # (points, cols)
-        dy = cm.origin[1] + (np.arange(r0, r1 + 1) + 0.5) * cm.resolution - xy[:, 1, None]  # (points, rows)
+        w, cx, cy = window
+        dx = cx - xy[:, 0, None]  # (points, cols)
+        dy = cy - xy[:, 1, None]  # (points, rows)
         d2 = dy[:, :, None] ** 2 + dx[:, None, :] ** 2  # (points, rows, cols)
         r2 = reach * reach
         near = d2 < r2 * (1.0 - 1e-9)
@@ -146,7 +152,7 @@ class RobotsLayer:
         if edge.any():  # rare: a cell centre within rounding of the reach
             p, i, j = np.nonzero(edge)
             near[p, i, j] = np.hypot(dx[p, j], dy[p, i]) < reach
-        w = np.minimum(weights, float(INSCRIBED)).astype(np.uint8)
-        best = np.where(near, w[:, None, None], np.uint8(0)).max(axis=0)
-        window = out[r0 : r1 + 1, c0 : c1 + 1]
-        np.maximum(window, best, out=window)
+        cap = np.minimum(weights, float(INSCRIBED)).astype(np.uint8)
+        best = np.where(near, cap[:, None, None], np.uint8(0)).max(axis=0)
+        view = out[w]
+        np.maximum(view, best, out=view)
