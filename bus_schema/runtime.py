@@ -3,6 +3,11 @@
 `run_service` opens one Bus, runs `main(bus, stop)` until it returns or SIGINT / SIGTERM sets
 `stop`, then cancels it, closes the session and returns an exit code (0 on a clean stop, 1 when
 the service failed unexpectedly, 2 when the router refuses the session: wrong credentials).
+
+A stop is bounded: a process that has not exited STOP_DEADLINE after the signal (a shutdown
+stuck in a blocking call, a thread that never ends) leaves at once with EXIT_OVERDUE. Under the
+runner this never matters (it sends SIGKILL after its grace period); it is what ends a process
+whose runner died (its parent-death SIGTERM) without anyone left to kill it.
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ import re
 import signal
 import socket
 import sys
+import threading
 from collections.abc import Callable, Coroutine, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -31,6 +37,8 @@ EXIT_REFUSED = 2  # the router listens but refuses the session: a wrong password
 REFUSAL_GRACE = 1.0  # [s] wall a session may take to open before the probes ask why it does not
 PROBE_PERIOD = 0.5  # [s] wall between two probes
 REFUSALS = 3  # refused probes in a row, with a router listening, that mean the credentials are wrong
+STOP_DEADLINE = 10.0  # [s] wall from a stop signal to the process's exit, at most (see the docstring)
+EXIT_OVERDUE = 3  # the process did not stop within STOP_DEADLINE of its stop signal
 _STREAM_ENDPOINT = re.compile(r"^(?:tcp|tls|ws)/\[?([^\]]+?)\]?:(\d+)(?:[?#].*)?$")
 
 
@@ -156,6 +164,26 @@ async def serve_forever(
     return await serve_composed(process, [Part(settings, process, main)])
 
 
+def _stop_within(stop: asyncio.Event, process: str, deadline: float) -> None:
+    """Set `stop` and, on the first signal, arm the exit deadline: a daemon timer thread, so that
+    it fires whatever the loop and the other threads are doing."""
+    if stop.is_set():
+        return
+    stop.set()
+    timer = threading.Timer(deadline, _overdue, (process, deadline))
+    timer.daemon = True
+    timer.name = "stop-deadline"
+    timer.start()
+
+
+def _overdue(process: str, deadline: float) -> None:
+    """The process did not exit within `deadline` [s] of its stop signal: leave now."""
+    with contextlib.suppress(Exception):
+        sys.stderr.write(f"{process} did not stop within {deadline:g} s of its stop signal; exiting ({EXIT_OVERDUE})\n")
+        sys.stderr.flush()
+    os._exit(EXIT_OVERDUE)
+
+
 async def serve_composed(process: str, parts: Sequence[Part]) -> int:
     """Run every part in this one process, on one zenoh session (the first part's settings),
     each with its own Bus over it and its own liveliness token, until all end or a signal asks
@@ -167,7 +195,7 @@ async def serve_composed(process: str, parts: Sequence[Part]) -> int:
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, stop.set)
+        loop.add_signal_handler(sig, _stop_within, stop, process, STOP_DEADLINE)
     async with contextlib.AsyncExitStack() as stack:
         # zenoh.open waits for the router without end (connect timeout -1). Should the router
         # never come (the runner and its router died), a stop signal must still end the

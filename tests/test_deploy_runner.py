@@ -18,6 +18,7 @@ from pathlib import Path
 import pytest
 from conftest import ROOT, free_port
 
+from bus_schema import runtime
 from deploy import procfile
 from deploy.progress import MissionMonitor
 from deploy.runner import Child, Runner, RunnerConfig, RunnerError, RunResult, port_listening
@@ -41,6 +42,7 @@ FAKE = textwrap.dedent(
     p.add_argument("--finish-file", type=Path)
     p.add_argument("--ignore-term", action="store_true")
     p.add_argument("--spawn-sleeper", action="store_true")
+    p.add_argument("--hang-on-stop", action="store_true")
     add_zenoh_args(p)
     a = p.parse_args()
     runtime.setup_logging(a.name)
@@ -55,7 +57,12 @@ FAKE = textwrap.dedent(
             asyncio.get_running_loop().remove_signal_handler(signal.SIGTERM)
             signal.signal(signal.SIGTERM, signal.SIG_IGN)
             await asyncio.Event().wait()
+        if a.hang_on_stop:
+            (a.pid_dir / f"{a.name}-serving.{os.getpid()}").touch()
         await stop.wait()
+        if a.hang_on_stop:  # a shutdown stuck in a blocking call, holding the loop
+            import time
+            time.sleep(600)
 
     async def sim(bus, stop):
         t = 0.0
@@ -393,7 +400,57 @@ class TestAuroUp:
         assert processes_mentioning(str(fleet.root), f"--port {port}")
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(10)
-        wait_for(lambda: processes_mentioning(str(fleet.root), f"--port {port}") == [], 20)
+        try:
+            wait_for(lambda: processes_mentioning(str(fleet.root), f"--port {port}") == [], 20)
+        except TimeoutError:
+            raise AssertionError(describe(processes_mentioning(str(fleet.root), f"--port {port}"), fleet)) from None
+
+    def test_a_stop_stuck_in_shutdown_still_ends_the_process(self, fleet: Fleet, router_port: int) -> None:
+        """A service whose shutdown blocks (its loop held in a blocking call) leaves by itself
+        STOP_DEADLINE after SIGTERM, with EXIT_OVERDUE, saying why: nobody else is left to kill
+        it when its runner died."""
+        proc = subprocess.Popen(
+            [sys.executable, str(fleet.fake), "service", "--name", "hung", "--pid-dir", str(fleet.pids),
+             "--hang-on-stop", "--connect", f"tcp/127.0.0.1:{router_port}"],
+            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True,
+            env={**os.environ, "PYTHONPATH": str(ROOT)},
+        )  # fmt: skip
+        try:
+            wait_for(lambda: bool(fleet.started("hung-serving")), 60)  # the session is open: the stop reaches the shutdown
+            os.kill(proc.pid, signal.SIGTERM)
+            code = proc.wait(runtime.STOP_DEADLINE + 30)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+            err = proc.stderr.read().decode(errors="replace") if proc.stderr else ""
+            if proc.stderr:
+                proc.stderr.close()
+        assert code == runtime.EXIT_OVERDUE, err
+        assert f"did not stop within {runtime.STOP_DEADLINE:g} s" in err
+
+
+def describe(pids: list[int], fleet: Fleet) -> str:
+    """What is left of a run, for a failure message: each process's state, where it waits, its
+    command line, and the tail of every log of the run."""
+    lines = []
+    for pid in pids:
+        proc = Path(f"/proc/{pid}")
+        try:
+            status = dict(line.split(":", 1) for line in (proc / "status").read_text().splitlines() if ":" in line)
+            wchan = (proc / "wchan").read_text()
+            cmdline = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            threads = len(list((proc / "task").iterdir()))
+        except OSError as exc:
+            lines.append(f"pid {pid}: {exc}")
+            continue
+        lines.append(f"pid {pid} state {status.get('State', '?').strip()} ppid {status.get('PPid', '?').strip()} "
+                     f"sigpnd {status.get('ShdPnd', '?').strip()} sigblk {status.get('SigBlk', '?').strip()} "
+                     f"sigign {status.get('SigIgn', '?').strip()} threads {threads} wchan {wchan}: {cmdline}")  # fmt: skip
+    for log_path in sorted((fleet.out / "logs").glob("*.log")) if (fleet.out / "logs").is_dir() else []:
+        tail = log_path.read_text(errors="replace").splitlines()[-8:]
+        lines.append(f"--- {log_path.name}\n" + "\n".join(tail))
+    return "processes left after the runner's SIGKILL:\n" + "\n".join(lines)
 
 
 def wait_for(predicate: Callable[[], bool], timeout: float) -> None:
