@@ -56,9 +56,12 @@ def implausible_jump(now: float, stamp: float, wall_gap: float | None) -> str | 
 class Clock:
     """Sim time as the simulator publishes it. `now` is 0.0 before the first tick."""
 
-    def __init__(self, bus: Bus, participant: str | None = None, input_driven: bool = False) -> None:
+    def __init__(self, bus: Bus, participant: str | None = None, input_driven: bool = False, follows: bool = False) -> None:
         self._bus = bus
         self.participant = participant
+        # Said with every ack (`PaceAck.follows`): only for a loop none of whose outputs the
+        # simulator reads and which reads its inputs by stamp.
+        self.follows = follows
         self.now = 0.0
         self.started = asyncio.Event()
         self._waiters: list[tuple[float, int, asyncio.Future[None]]] = []
@@ -107,7 +110,8 @@ class Clock:
     def _ack(self, awaiting: float) -> None:
         if self._pace_key is not None and awaiting != self._last_ack:
             self._last_ack = awaiting
-            self._bus.publish(self._pace_key, PaceAck(participant=self.participant or "", awaiting=awaiting))
+            ack = PaceAck(participant=self.participant or "", awaiting=awaiting, follows=self.follows)
+            self._bus.publish(self._pace_key, ack)
 
     def handled(self, stamp: float) -> None:
         """An input-driven participant has handled every input stamped up to `stamp` [s]: the

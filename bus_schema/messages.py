@@ -51,6 +51,11 @@ class PaceAck(Message):
 
     participant: str = Field(min_length=1, max_length=128)
     awaiting: Stamp
+    # True: a loop whose outputs the simulator never reads and which reads every input by its
+    # stamp (never one stamped after its tick), so that in the exact lock step the world may
+    # step on to the next stamp while it finishes its tick; the clock of that stamp still waits
+    # for it. False (the default, always safe): the world waits for it before it steps.
+    follows: bool = False
 
 
 # --- motion and sensors ------------------------------------------------------------------

@@ -92,7 +92,8 @@ ENTRIES: tuple[Entry, ...] = (
     # --- world and sim ---------------------------------------------------------------------
     Entry(keys.CLOCK, Kind.TOPIC, m.Clock, "sim time, at the stamps the paced loops sleep until", _SIM, _ALL,
           Delivery.MUST_ARRIVE),
-    Entry("pace/{participant}", Kind.TOPIC, m.PaceAck, "a paced loop's ack: the sim time it waits for",
+    Entry("pace/{participant}", Kind.TOPIC, m.PaceAck,
+          "a paced loop's ack: the sim time it waits for, and whether it `follows` (the lock step steps on without it)",
           ("controller", "nav_planner", "pose", "world_model"), _SIM, Delivery.MUST_ARRIVE),
     Entry(keys.ESTOP, Kind.TOPIC, m.EStop, "emergency stop engaged / released", ("auro estop",),
           ("simulator", "nav_planner"), Delivery.MUST_ARRIVE),

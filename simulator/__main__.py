@@ -36,6 +36,12 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     parser.add_argument("--no-obstacles", action="store_true", help="remove the four obstacles")
     parser.add_argument("--lag", type=float, default=0.05, help="how far sim time may run past a paced participant [s]")
+    parser.add_argument(
+        "--wait-all",
+        action="store_true",
+        help="with --lag 0: the world waits for every paced loop before it steps (the reference lock step; "
+        "by default it waits for the nav planners and holds only the clock for the others: the same runs, faster)",
+    )
     parser.add_argument("--stall-timeout", type=float, default=2.0, help="skip a participant blocked this long [wall s]")
     parser.add_argument("--publish-frames", action="store_true", help="render mode: publish JPEG camera frames")
     parser.add_argument(
@@ -94,6 +100,8 @@ def parse_settings(parser: argparse.ArgumentParser, args: argparse.Namespace) ->
         parser.error(f"--lag must be in [0, 10] sim seconds, got {args.lag}")
     if args.stall_timeout <= 0:
         parser.error(f"--stall-timeout must be > 0 wall seconds, got {args.stall_timeout}")
+    if args.wait_all and args.lag != 0:
+        parser.error(f"--wait-all needs --lag 0 (the lock step), got --lag {args.lag:g}")
     if args.publish_frames and args.camera != "render":
         parser.error("--publish-frames needs --camera render (the fast camera renders no images)")
     if args.await_participants < 0:
@@ -114,6 +122,7 @@ def parse_settings(parser: argparse.ArgumentParser, args: argparse.Namespace) ->
         lidar_noise=args.lidar_noise,
         obstacles=not args.no_obstacles,
         lag=args.lag,
+        wait_all=args.wait_all,
         stall_timeout=args.stall_timeout,
         publish_frames=args.publish_frames,
         await_participants=args.await_participants,

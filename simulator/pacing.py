@@ -10,7 +10,7 @@ Both take the wall time as an argument so tests can drive them without sleeping.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Container, Iterable, Mapping
 from dataclasses import dataclass, field
 
 _EPS = 1e-9
@@ -37,6 +37,10 @@ class PaceGate:
 
     lag: float = 0.05
     stall_timeout: float = 2.0
+    # The lag of each participant by name, when they differ (None: `lag` for all): the lock step
+    # lets the world step on while the loops whose outputs it does not read finish their tick
+    # (`follower_lags`), and holds the clock for them instead (`ClockSchedule.lagging`).
+    lag_of: Callable[[str], float] | None = None
     _last_ack: dict[str, float | None] = field(default_factory=dict)
     _blocked_since: dict[str, float] = field(default_factory=dict)
     _skipped: dict[str, float | None] = field(default_factory=dict)  # name -> the ack it stalled on
@@ -45,8 +49,12 @@ class PaceGate:
     def skipped(self) -> frozenset[str]:
         return frozenset(self._skipped)
 
-    def decide(self, target: float, live: Iterable[str], acks: Mapping[str, float], wall: float) -> GateDecision:
-        """May the clock advance to `target` [sim s]? `acks` maps participant -> awaiting [sim s]."""
+    def decide(
+        self, target: float, live: Iterable[str], acks: Mapping[str, float], wall: float, published: float = math.inf
+    ) -> GateDecision:
+        """May the clock advance to `target` [sim s]? `acks` maps participant -> awaiting [sim s].
+        `published` [sim s] is the newest clock stamp sent: a participant awaiting a later one
+        waits for the clock, not the other way round, so it is never skipped for stalling."""
         live_set = set(live)
         for gone in [n for n in self._last_ack if n not in live_set]:
             self._last_ack.pop(gone, None)
@@ -68,9 +76,14 @@ class PaceGate:
                 del self._skipped[name]
                 resumed.append(name)
             awaiting = ack if ack is not None else 0.0
-            limit = min(limit, awaiting + self.lag)
-            if target <= awaiting + self.lag + _EPS:
+            lag = self.lag if self.lag_of is None else self.lag_of(name)
+            limit = min(limit, awaiting + lag)
+            if target <= awaiting + lag + _EPS:
                 self._blocked_since.pop(name, None)
+                continue
+            if awaiting > published + _EPS:  # it waits for a clock stamp not sent yet: not stalled
+                self._blocked_since.pop(name, None)
+                blockers.append(name)
                 continue
             since = self._blocked_since.setdefault(name, wall)
             if wall - since > self.stall_timeout:
@@ -204,6 +217,30 @@ class ClockSchedule:
         self._held_since = None
         return True, held
 
+    def lagging(self, now: float, ticking: Iterable[str], acks: Mapping[str, float], skipped: Iterable[str] = ()) -> list[str]:
+        """The paced loops that have not yet acked their ticks before `now` [s] (awaiting an
+        earlier stamp), leaving out `skipped` ones and newcomers without an ack: in the lock
+        step the clock waits for them (`follower_lags` let the world step on meanwhile)."""
+        left_out = set(skipped)
+        return [n for n in ticking if n not in left_out and (a := acks.get(n)) is not None and a < now - _EPS]
+
     def published(self, now: float) -> None:
         self.last = now
         self._announce = False
+
+
+
+def follower_lags(followers: Container[str], period: float) -> Callable[[str], float]:
+    """The lock step's lag per participant: `period` [sim s] (one tick of the clock grid) for
+    the `followers` (the loops whose acks say `follows`: the simulator reads none of their
+    outputs, and they read their inputs by stamp), 0 for every other loop (the nav planners,
+    whose cmd_vel drives the world, and any loop that does not say). The world then steps to
+    the next stamp as soon as the others have acked it, while the followers finish their tick;
+    what it publishes meanwhile is stamped after that tick, so they read it only at a later
+    one, and the clock of the next stamp still waits for every loop (`ClockSchedule.lagging`):
+    each tick sees exactly what it saw when the world waited for everyone."""
+
+    def lag(name: str) -> float:
+        return period if name in followers else 0.0
+
+    return lag

@@ -50,11 +50,12 @@ from bus_schema.messages import (
 from simulator.detection import detect_items
 from simulator.engine import TOUCH, SimConfig, Simulation
 from simulator.items import COLOUR_ORDER
-from simulator.pacing import ClockSchedule, PaceGate, WallPacer, participant_name
+from simulator.pacing import ClockSchedule, PaceGate, WallPacer, follower_lags, participant_name
 from simulator.referee import Referee, TruthLog, write_json_atomic
 
 PROCESS = "simulator"
 log = logging.getLogger("auro.simulator")
+
 
 ODOM_RATE = world.ODOM_RATE  # [Hz]
 ODOM_LIMIT = 9.99  # [m] odom-frame coordinates are clipped to what the message accepts
@@ -86,6 +87,7 @@ class Settings:
     await_timeout: float  # [wall s]
     dt: float = 0.01  # [sim s]
     full_frame_render: bool = False  # render mode: render whole frames, not just windows around items
+    wait_all: bool = False  # lock step: the world waits for every paced loop (not only the nav planners) to step
     wheel_accel: float = world.DEFAULT_WHEEL_ACCELERATION  # [m/s²] at the wheel rim; 0 = unlimited
     lidar_noise: float = world.DEFAULT_LIDAR_NOISE  # lidar range noise standard deviation [m]; 0 = noiseless
     out: Path | None = None  # where the referee writes referee.json and truth.jsonl; None: nowhere
@@ -300,6 +302,7 @@ class OrderedInbox:
 
     def __init__(self, bus: Bus, sim: Simulation, acks: dict[str, float], wake: asyncio.Event) -> None:
         self.bus, self.sim, self.acks, self.wake = bus, sim, acks, wake
+        self.followers: set[str] = set()  # participants whose newest ack says it follows (`PaceAck.follows`)
         self._robots = set(sim.robot_ids)
         # Handed over on zenoh's thread in arrival order, one loop wake-up per burst.
         remote = zenoh.Locality.REMOTE
@@ -332,6 +335,7 @@ class OrderedInbox:
                 self.bus.rejections.warning(f"sub:{rel}", "dropped message on %s: %s", rel, exc)
                 return
             self.acks[tail] = ack.awaiting
+            (self.followers.add if ack.follows else self.followers.discard)(tail)
             self.wake.set()
 
 
@@ -439,7 +443,16 @@ async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Eve
         wake.set()
 
     input_alive.listeners.append(on_input_token)
-    gate = PaceGate(lag=settings.lag, stall_timeout=settings.stall_timeout)
+    # The exact lock step lets the world step on to the next stamp once the loops whose outputs it
+    # reads (the nav planners' cmd_vel) have acked it, and holds that stamp's clock for the loops
+    # that follow (their acks say so: the controllers).
+    lockstep_followers = settings.lag == 0.0 and not settings.wait_all
+    lag_of = follower_lags(inbox.followers, 1.0 / world.NAV_CONTROL_RATE) if lockstep_followers else None
+
+    def new_gate() -> PaceGate:
+        return PaceGate(lag=settings.lag, stall_timeout=settings.stall_timeout, lag_of=lag_of)
+
+    gate = new_gate()
     pacer = WallPacer(settings.speed)
 
     odom_due, scan_due = Every(1.0 / ODOM_RATE), Every(1.0 / world.LIDAR_RATE)
@@ -493,6 +506,8 @@ async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Eve
     def clock_if_due() -> bool:
         ticking = [n for n in live if n not in inputs]
         waited_for = [n for n in live if n in inputs] if barrier else []
+        if barrier and schedule.lagging(sim.time, ticking, acks, gate.skipped):
+            return False  # a loop still on its tick before this stamp (the world stepped on meanwhile)
         due, passed_over = schedule.due(
             sim.time, ticking, acks, waited_for, wall=time.monotonic(), inputs_through=out.odom_stamp
         )
@@ -514,6 +529,7 @@ async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Eve
         live = [participant_name(k) for k in pace_alive.tokens]
 
     end_step = round(settings.duration / settings.dt)
+    overlapped = 0  # lock step: steps taken while a loop that the world does not wait for finished its tick
     wall_start = time.monotonic()
     blocked_logged = 0.0
     # A client that loses its router keeps stepping in a void: nothing it publishes arrives and
@@ -555,7 +571,7 @@ async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Eve
             router_lost_at = None
             recent_live.clear()
             # Stall timers ran on through the outage; a fresh gate does not skip anyone for it.
-            gate = PaceGate(lag=settings.lag, stall_timeout=settings.stall_timeout)
+            gate = new_gate()
         target = round((sim.steps + 1) * settings.dt, 9)
         if live_dirty:
             live_dirty = False
@@ -564,7 +580,7 @@ async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Eve
         # waiting for its first sample: publish the present time before holding for them.
         clock_if_due()
         # Input-driven participants react to what stepping produces: they never hold it.
-        decision = gate.decide(target, [n for n in live if n not in inputs], acks, now_wall)
+        decision = gate.decide(target, [n for n in live if n not in inputs], acks, now_wall, published=schedule.last)
         for name in decision.skipped:
             log.warning("paced participant %s stalled for %.1f s at sim %.2f s; skipping it until it acks", name,
                         settings.stall_timeout, sim.time)  # fmt: skip
@@ -578,6 +594,8 @@ async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Eve
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(wake.wait(), WAIT_POLL)
             continue
+        if lag_of is not None and schedule.lagging(target, [n for n in live if n not in inputs], acks, gate.skipped):
+            overlapped += 1  # a step taken while a loop still finishes its tick (see `follower_lags`)
         delay = pacer.delay(target, now_wall)
         if delay > 0:
             await asyncio.sleep(delay)
@@ -612,4 +630,6 @@ async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Eve
         "mission over at sim %.2f s after %.1f s wall (x%.1f), score %d",
         sim.time, wall, sim.time / wall if wall > 0 else math.inf, sim.rules.score,
     )  # fmt: skip
+    if settings.lag == 0.0:
+        log.info("lock step: %d of %d steps taken while a loop finished its tick", overlapped, sim.steps)
     await asyncio.sleep(0.3)  # let the final samples leave before the session closes

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from simulator.pacing import ClockSchedule, PaceGate, WallPacer, participant_name
+from simulator.pacing import ClockSchedule, PaceGate, WallPacer, follower_lags, participant_name
 
 
 class TestPaceGate:
@@ -69,6 +69,39 @@ class TestPaceGate:
         assert gate.next_deadline(0.0) is None
         gate.decide(5.0, ["a"], {"a": 1.0}, wall=3.0)
         assert gate.next_deadline(3.0) == pytest.approx(5.0)
+
+    def test_the_lock_step_steps_on_once_the_leaders_acked(self) -> None:
+        """With follower lags the world may step to the next stamp as soon as the nav planner
+        acked it, while the controller still finishes its tick; one step further, both hold it."""
+        gate = PaceGate(lag=0.0, lag_of=follower_lags({"controller-robot1", "world_model"}, 0.05))
+        live = ["controller-robot1", "nav_planner-robot1", "world_model"]
+        acks = {"controller-robot1": 1.0, "nav_planner-robot1": 1.05, "world_model": 1.0}
+        for target in (1.01, 1.02, 1.03, 1.04, 1.05):
+            assert gate.decide(target, live, acks, wall=0.0, published=1.0).allowed
+        held = gate.decide(1.06, live, acks, wall=0.0, published=1.0)
+        assert not held.allowed and set(held.blockers) == set(live)
+        early = gate.decide(1.01, live, {**acks, "nav_planner-robot1": 1.0}, wall=0.0, published=1.0)
+        assert not early.allowed and early.blockers == ("nav_planner-robot1",)  # the leader has not acked
+
+    def test_a_loop_waiting_for_a_stamp_not_sent_is_never_skipped(self) -> None:
+        """A loop that acked a stamp the clock has not sent yet waits for the world: it holds the
+        next step but is not stalled; the loop the clock waits for is."""
+        gate = PaceGate(lag=0.0, stall_timeout=2.0, lag_of=follower_lags({"controller-robot1", "world_model"}, 0.05))
+        live = ["controller-robot1", "nav_planner-robot1"]
+        acks = {"controller-robot1": 1.0, "nav_planner-robot1": 1.05}
+        assert not gate.decide(1.06, live, acks, wall=10.0, published=1.0).allowed
+        late = gate.decide(1.06, live, acks, wall=12.5, published=1.0)
+        assert late.skipped == ("controller-robot1",) and late.blockers == ("nav_planner-robot1",)
+        gate = PaceGate(lag=0.0, stall_timeout=2.0)
+        assert not gate.decide(1.06, ["a"], {"a": 1.05}, wall=10.0, published=1.0).allowed
+        assert gate.decide(1.06, ["a"], {"a": 1.05}, wall=12.5, published=1.0).skipped == ()
+        assert gate.decide(1.06, ["a"], {"a": 1.05}, wall=10.0, published=1.05).skipped == ()
+        assert gate.decide(1.06, ["a"], {"a": 1.05}, wall=12.6, published=1.05).skipped == ("a",)
+
+    def test_only_the_loops_that_say_they_follow_lag(self) -> None:
+        lag = follower_lags({"controller-robot2"}, 0.05)
+        names = ("nav_planner-robot2", "controller-robot2", "world_model", "my-driver")
+        assert [lag(n) for n in names] == [0.0, 0.05, 0.0, 0.0]
 
 
 class TestWallPacer:
@@ -141,3 +174,12 @@ class TestClockSchedule:
         assert s.due(0.1, ["nav"], acks, ["pose"], wall=12.6) == (True, [])  # still passed over
         acks["pose"] = 0.02
         assert s.due(0.11, ["nav"], {**acks, "nav": 0.11}, ["pose"], wall=12.7) == (False, [])  # acked again: held again
+
+    def test_the_lock_step_holds_a_stamp_for_loops_still_on_an_earlier_tick(self) -> None:
+        """`lagging`: the loops awaiting a stamp before `now`, but for skipped ones and newcomers."""
+        s = ClockSchedule()
+        acks = {"controller-robot1": 1.0, "nav_planner-robot1": 1.05, "world_model": 1.1}
+        ticking = [*acks, "newcomer"]
+        assert s.lagging(1.05, ticking, acks) == ["controller-robot1"]
+        assert s.lagging(1.05, ticking, acks, skipped={"controller-robot1"}) == []
+        assert s.lagging(1.05, ticking, {**acks, "controller-robot1": 1.05}) == []

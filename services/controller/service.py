@@ -115,7 +115,9 @@ class Controller:
         self.bus = bus
         self.settings = settings
         robot = settings.robot
-        self.clock = Clock(bus, participant=settings.process)
+        # It follows: the simulator reads none of its outputs (goals go to the nav planner), and
+        # each tick reads its inputs stamped at or before it (`snapshot`).
+        self.clock = Clock(bus, participant=settings.process, follows=True)
         # Inputs are read only at ticks: they wait in one inbox (no wake-up per sample) that
         # each tick drains first.
         self.inbox_raw = Inbox()

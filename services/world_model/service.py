@@ -16,6 +16,7 @@ import asyncio
 import logging
 import math
 from dataclasses import dataclass, field
+from typing import TypeVar
 
 from pydantic import BaseModel
 
@@ -158,6 +159,15 @@ class WorldModelService:
         )  # fmt: skip
 
 
+S = TypeVar("S", ItemHolders, ItemList)
+
+
+def _split_due(received: list[S], now: float) -> tuple[list[S], list[S]]:
+    """(the messages stamped at or before `now` [s], the later ones), each in arrival order."""
+    due = [m for m in received if m.stamp <= now + 1e-6]
+    return due, ([m for m in received if m.stamp > now + 1e-6] if len(due) < len(received) else [])
+
+
 async def run(bus: Bus, settings: WorldModelSettings, stop: asyncio.Event) -> None:
     if settings.strategy != "fleet":
         log.info("strategy %s does not use the shared world model: idle", settings.strategy)
@@ -174,22 +184,33 @@ async def run(bus: Bus, settings: WorldModelSettings, stop: asyncio.Event) -> No
     detections = {r: bus.reliable(keys.items(r), ItemList, maxsize=64, inbox=inbox) for r in service.robots}
     holders = bus.reliable(keys.ITEM_HOLDERS, ItemHolders, maxsize=256, inbox=inbox)
     fleet = bus.reliable(keys.ALL_FLEET_STATES, FleetState, maxsize=256, inbox=inbox)
-    clock = Clock(bus, participant="world_model")
+    # It follows (`PaceAck.follows`): the simulator reads none of its outputs, and each tick reads
+    # its inputs by stamp (below), so in the lock step the world may step on while it ticks.
+    clock = Clock(bus, participant="world_model", follows=True)
     log.info("world model up for %d robot(s); waiting for the clock", settings.robots)
     await clock.wait_started()
     next_coverage = 0.0
     next_stats = service.timing.stats_period
     later_states: list[FleetState] = []  # received, stamped at or after the present tick
+    # Holders and frames stamped after the present tick wait for the tick of their time.
+    later_holders: list[ItemHolders] = []
+    later_frames: dict[str, list[ItemList]] = {r: [] for r in service.robots}
     async for now in clock.every(PERIOD):
         if stop.is_set():
             break
         inbox.drain()
         while (env := holders.get_nowait()) is not None:
-            service.on_holders(env.msg)
+            later_holders.append(env.msg)
+        due, later_holders = _split_due(later_holders, now)
+        for held in due:
+            service.on_holders(held)
         for r, sub in detections.items():
-            got = False
             while (frame := sub.get_nowait()) is not None:
-                service.on_detections(r, frame.msg, now)
+                later_frames[r].append(frame.msg)
+            frames, later_frames[r] = _split_due(later_frames[r], now)
+            got = False
+            for item_list in frames:
+                service.on_detections(r, item_list, now)
                 got = True
             if not got and service.pending[r]:
                 service.pending[r], old = [], service.pending[r]
