@@ -56,7 +56,6 @@ from simulator.referee import Referee, TruthLog, write_json_atomic
 PROCESS = "simulator"
 log = logging.getLogger("auro.simulator")
 
-
 ODOM_RATE = world.ODOM_RATE  # [Hz]
 ODOM_LIMIT = 9.99  # [m] odom-frame coordinates are clipped to what the message accepts
 TRUTH_RATE = world.TRUTH_RATE  # [Hz]
@@ -445,7 +444,7 @@ async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Eve
     input_alive.listeners.append(on_input_token)
     # The exact lock step lets the world step on to the next stamp once the loops whose outputs it
     # reads (the nav planners' cmd_vel) have acked it, and holds that stamp's clock for the loops
-    # that follow (their acks say so: the controllers).
+    # that follow (their acks say so: the controllers and the world model).
     lockstep_followers = settings.lag == 0.0 and not settings.wait_all
     lag_of = follower_lags(inbox.followers, 1.0 / world.NAV_CONTROL_RATE) if lockstep_followers else None
 
