@@ -128,6 +128,45 @@ class TestSimulatorProcess:
         scan = per_robot["scan-robot1"].value
         assert len(scan.ranges) == 360 and scan.angle_min == 0.0
 
+    async def test_a_hung_follower_is_passed_over_and_the_loop_waiting_for_its_clock_is_not(
+        self, bus: Bus, bus2: Bus, proc_env: dict[str, str]
+    ) -> None:
+        """Lock step: a follower (its acks say `follows`) that stops acking holds the clock for
+        the stall timeout only; the leader, waiting for the stamp the follower holds, is never
+        skipped for it, and the mission runs to its end."""
+        truth = bus.latest(keys.SIM_TRUTH, SimTruth)
+        leader = Clock(bus, participant="test-leader")
+        follower = Clock(bus, participant="test-follower", follows=True)
+        await declared(bus2, [keys.SIM_TRUTH, keys.CLOCK], "test-leader")
+        await wait_token(bus2, keys.alive_pace("test-follower"))
+        proc = start_simulator(proc_env, "--duration", "1", "--speed", "max", "--lag", "0", "--stall-timeout", "0.5")
+
+        async def lead() -> None:  # a 20 Hz driver, as the nav planner
+            await leader.wait_started(30)
+            while leader.now < 1.0 - 1e-9:
+                tick = round(math.floor(leader.now * 20 + 1e-6) / 20, 9)
+                bus.publish(keys.cmd_vel("robot1"), Twist(stamp=leader.now, linear_x=0.2, angular_z=0.0))
+                await leader.sleep_until(min(1.0, round(tick + 0.05, 9)))
+
+        async def follow() -> None:  # acks its tick of 0.05, then hangs
+            await follower.wait_started(30)
+            await follower.sleep_until(0.05)
+            await asyncio.Event().wait()
+
+        hung = asyncio.create_task(follow())
+        try:
+            await lead()
+            assert await wait_exit(proc, 30) == 0
+        finally:
+            hung.cancel()
+            stop_group(proc)
+        assert proc.stderr is not None
+        stderr = proc.stderr.read().decode()
+        assert "paced participant test-follower stalled" in stderr, stderr[-2000:]
+        assert "test-leader stalled" not in stderr, stderr[-2000:]
+        assert truth.value is not None and truth.value.stamp == pytest.approx(1.0)
+        assert truth.value.robots[0].x > -3.5 + 0.1  # it drove
+
     async def test_speed_max_and_speed_one_give_the_same_outcome(self, bus: Bus, bus2: Bus, proc_env: dict[str, str]) -> None:
         """With lag 0 a deterministic paced driver ends at the same pose at either speed."""
         poses = []
