@@ -229,7 +229,6 @@ class ClockSchedule:
         self._announce = False
 
 
-
 def follower_lags(followers: Container[str], period: float) -> Callable[[str], float]:
     """The lock step's lag per participant: `period` [sim s] (one tick of the clock grid) for
     the `followers` (the loops whose acks say `follows`: the simulator reads none of their

@@ -579,7 +579,8 @@ async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Eve
         # waiting for its first sample: publish the present time before holding for them.
         clock_if_due()
         # Input-driven participants react to what stepping produces: they never hold it.
-        decision = gate.decide(target, [n for n in live if n not in inputs], acks, now_wall, published=schedule.last)
+        ticking = [n for n in live if n not in inputs]
+        decision = gate.decide(target, ticking, acks, now_wall, published=schedule.last)
         for name in decision.skipped:
             log.warning("paced participant %s stalled for %.1f s at sim %.2f s; skipping it until it acks", name,
                         settings.stall_timeout, sim.time)  # fmt: skip
@@ -593,7 +594,7 @@ async def _loop(bus: Bus, sim: Simulation, settings: Settings, stop: asyncio.Eve
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(wake.wait(), WAIT_POLL)
             continue
-        if lag_of is not None and schedule.lagging(target, [n for n in live if n not in inputs], acks, gate.skipped):
+        if lag_of is not None and schedule.lagging(target, ticking, acks, gate.skipped):
             overlapped += 1  # a step taken while a loop still finishes its tick (see `follower_lags`)
         delay = pacer.delay(target, now_wall)
         if delay > 0:

@@ -164,8 +164,7 @@ S = TypeVar("S", ItemHolders, ItemList)
 
 def _split_due(received: list[S], now: float) -> tuple[list[S], list[S]]:
     """(the messages stamped at or before `now` [s], the later ones), each in arrival order."""
-    due = [m for m in received if m.stamp <= now + 1e-6]
-    return due, ([m for m in received if m.stamp > now + 1e-6] if len(due) < len(received) else [])
+    return [m for m in received if m.stamp <= now + 1e-6], [m for m in received if m.stamp > now + 1e-6]
 
 
 async def run(bus: Bus, settings: WorldModelSettings, stop: asyncio.Event) -> None:
